@@ -1,0 +1,116 @@
+"""The planner's cost terms: one small critic each, composed with a weight by the planner (as Nav2 MPPI does).
+
+Every critic scores all rollouts at once and returns ``ψ (B, R)``; some also rule rollouts infeasible.
+The paper's three are goal, speed and risk; lean and obstacles are ours (the plain DWA baseline uses obstacles).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+from service.core.dynamics import BikeParams, Rollouts
+
+
+@dataclass(frozen=True)
+class RolloutBatch:
+    """What the critics see: B requests × S steps × R rollouts."""
+
+    rollouts: Rollouts
+    bike: BikeParams
+    goal: torch.Tensor
+    """(B, 2) world x, y."""
+    desired_speed: torch.Tensor
+    """(B, 1): the paper's v_max, the speed the rider would like to hold."""
+    waypoint_risk: torch.Tensor | None
+    """(B, S, R) risk under the body at each waypoint, or None without a risk map (plain DWA)."""
+    obstacles: torch.Tensor
+    """(B, O, 3) circles ``x, y, radius``; padding rows have radius 0 and ``obstacle_valid`` False."""
+    obstacle_valid: torch.Tensor
+    """(B, O)."""
+    obstacle_influence_m: torch.Tensor
+    """(B, 1): clearance beyond which an obstacle costs nothing."""
+
+
+@dataclass(frozen=True)
+class Score:
+    cost: torch.Tensor
+    """ψ for every rollout, (B, R)."""
+    feasible: torch.Tensor | None = None
+    """(B, R) where the critic rules rollouts out; None when it never does."""
+
+
+class Critic(Protocol):
+    name: str
+
+    def evaluate(self, batch: RolloutBatch) -> Score: ...
+
+
+class GoalCritic:
+    """ψ_goal: Euclidean distance from the rollout's final position to the goal (m)."""
+
+    name = "goal"
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        dx = batch.rollouts.x[:, -1] - batch.goal[:, 0:1]
+        dy = batch.rollouts.y[:, -1] - batch.goal[:, 1:2]
+        return Score(torch.hypot(dx, dy))
+
+
+class SpeedCritic:
+    """ψ_speed: ``v_max − v_T``, the shortfall of the final speed (m/s)."""
+
+    name = "speed"
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        return Score(batch.desired_speed - batch.rollouts.speed[:, -1])
+
+
+class RiskCritic:
+    """ψ_risk: mean risk under the body along the rollout, in [0, C_max]; zero with no risk map."""
+
+    name = "risk"
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        if batch.waypoint_risk is None:
+            return Score(torch.zeros_like(batch.rollouts.x[:, -1]))
+        return Score(batch.waypoint_risk.mean(dim=1))
+
+
+class LeanCritic:
+    """ψ_lean: the largest lean along the rollout as a fraction of the limit, in [0, 1] where feasible.
+
+    Rollouts that need more lean, or a faster change of lean, than the bike allows are infeasible.
+    """
+
+    name = "lean"
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        return Score(batch.rollouts.max_abs_lean / batch.bike.max_lean, batch.rollouts.feasible)
+
+
+class ObstacleCritic:
+    """ψ_obstacle: ``1 − clearance / influence`` at the closest approach, in [0, 1]; touching is infeasible.
+
+    Clearance is from the body's edge (half the bike's width from its centre line) to the circle's rim.
+    """
+
+    name = "obstacle"
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        rollouts = batch.rollouts
+        if batch.obstacles.shape[1] == 0:
+            return Score(torch.zeros_like(rollouts.x[:, -1]))
+        obstacles = batch.obstacles[:, :, None, None, :]  # (B, O, 1, 1, 3) against waypoints (B, 1, S, R)
+        dx = rollouts.x.unsqueeze(1) - obstacles[..., 0]
+        dy = rollouts.y.unsqueeze(1) - obstacles[..., 1]
+        gap = torch.hypot(dx, dy) - obstacles[..., 2] - batch.bike.width / 2
+        gap = gap.masked_fill(~batch.obstacle_valid[:, :, None, None], float("inf"))
+        clearance = gap.amin(dim=(1, 2))
+        cost = (1.0 - clearance.clamp_min(0.0) / batch.obstacle_influence_m).clamp_min(0.0)
+        return Score(cost, clearance >= 0.0)
+
+
+DEFAULT_CRITICS: tuple[Critic, ...] = (GoalCritic(), SpeedCritic(), RiskCritic(), LeanCritic(), ObstacleCritic())

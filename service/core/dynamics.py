@@ -1,0 +1,135 @@
+"""Motorcycle dynamics: the paper's kinematic bicycle, all rollouts at once, plus the lean it implies.
+
+State ``[x, y, θ, v, δ]`` (rear-wheel reference point), controls ``(a, δ̇)`` held over the horizon::
+
+    ẋ = v cos θ,  ẏ = v sin θ,  θ̇ = v tan δ / L,  v̇ = a,  and δ̇ as commanded.
+
+The paper leaves lean out of the planner; we do not. A steady turn needs the lean
+``φ = atan(v² tan δ / (g L))``; rollouts that ask for more lean, or a faster change of lean, than the bike and
+rider allow are infeasible, and the steering window shrinks with speed (|κ| ≤ g tan φ_max / v²).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+from service.core.errors import InputError, require_finite_fields
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class BikeParams:
+    """A Kawasaki Ninja 400-class bike and a road rider.
+
+    Sources: Kawasaki's Ninja 400 specifications (wheelbase 1,370 mm, overall width 710 mm, steering angle
+    35° each way); the motorcycle-dynamics literature for lean (street tyres and ground clearance allow
+    ≈ 45–50°; Cossalter, *Motorcycle Dynamics*) and for braking (riders in emergency-braking studies reach
+    0.5–0.8 g; we take 0.6 g); acceleration 3 m/s² is brisk road riding, well inside the bike's ability.
+    """
+
+    wheelbase: float = 1.37
+    width: float = 0.8
+    """Body plus rider's knees and bars, metres: what must stay clear of a hazard."""
+    max_steer: float = math.radians(35.0)
+    max_steer_rate: float = 0.5
+    """rad/s of kinematic steering angle."""
+    max_accel: float = 3.0
+    max_brake: float = 0.6 * GRAVITY
+    """m/s², a positive deceleration."""
+    max_lean: float = math.radians(45.0)
+    max_lean_rate: float = math.radians(40.0)
+    """rad/s: brisk but ordinary counter-steering; racers roll faster."""
+
+    def __post_init__(self) -> None:
+        require_finite_fields(self, "bike")
+        for item in fields(self):
+            if getattr(self, item.name) <= 0:
+                raise InputError(f"bike.{item.name}", "must be > 0")
+        if self.max_lean >= math.pi / 2:
+            raise InputError("bike.max_lean", "must be below 90 degrees")
+
+    def steer_limit(self, speed: torch.Tensor) -> torch.Tensor:
+        """The largest |δ| at ``speed``: the mechanical lock, or the lean limit on curvature, whichever binds."""
+        speed_sq = (speed * speed).clamp_min(1e-6)
+        lean_bound = torch.atan(self.wheelbase * GRAVITY * math.tan(self.max_lean) / speed_sq)
+        return lean_bound.clamp(max=self.max_steer)
+
+    def lean(self, speed: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
+        """Steady-turn lean, > 0 when leaning left (δ > 0 turns left)."""
+        return torch.atan(speed * speed * torch.tan(steer) / (GRAVITY * self.wheelbase))
+
+    def steer_rate_limit(self, speed: torch.Tensor) -> torch.Tensor:
+        """The largest |δ̇| at ``speed``: the rider's steering rate, or what keeps the lean rate in bounds
+        (dφ/dδ = v²/(g L) near upright, where the lean is most sensitive to steering)."""
+        sensitivity = (speed * speed / (GRAVITY * self.wheelbase)).clamp_min(1e-6)
+        return (self.max_lean_rate / sensitivity).clamp(max=self.max_steer_rate)
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    """Trajectories ``(B, S, R)`` at the S steps after the start (time-major: reductions over time are cheap);
+    ``max_abs_lean`` and ``feasible`` are ``(B, R)``."""
+
+    x: torch.Tensor
+    y: torch.Tensor
+    yaw: torch.Tensor
+    speed: torch.Tensor
+    steer: torch.Tensor
+    lean: torch.Tensor
+    max_abs_lean: torch.Tensor
+    feasible: torch.Tensor
+
+
+def simulate(
+    bike: BikeParams,
+    start: torch.Tensor,
+    accel: torch.Tensor,
+    steer_rate: torch.Tensor,
+    dt: float,
+    steps: int,
+    start_lean: torch.Tensor | None = None,
+) -> Rollouts:
+    """Integrate constant controls from ``start (B, 5)`` = ``[x, y, θ, v, δ]`` for every control ``(B, R)``.
+
+    Speed is linear in time under constant controls and steering is linear until it reaches the speed's
+    steering window, where it saturates (the rider holds the lean), so every step is computed at once.
+    Heading and position are running sums: forward Euler in θ, mid-point heading for position, which keeps a
+    constant-steer rollout on its circle to second order. Speed never goes below zero. ``start_lean (B,)``,
+    when given, is the measured lean the first step's lean rate is counted from; otherwise the steady-turn
+    lean of the start state as it is (before its steering is clamped into the window).
+    """
+    dtype, device = accel.dtype, accel.device
+    times = (torch.arange(0, steps + 1, dtype=dtype, device=device) * dt).unsqueeze(-1)  # t_0 .. t_S
+    x0, y0, yaw0, v0, steer0 = (start[:, i, None, None] for i in range(5))
+    speed = torch.addcmul(v0, accel.unsqueeze(1), times).clamp_min_(0.0)  # (B, S + 1, R)
+    limit = bike.steer_limit(speed)
+    steer = torch.addcmul(steer0, steer_rate.unsqueeze(1), times)
+    steer = torch.maximum(torch.minimum(steer, limit), limit.neg_())
+    tan_steer = torch.tan(steer)
+    yaw_step = speed[:, :-1] * tan_steer[:, :-1] * (dt / bike.wheelbase)
+    running_sum = torch.tril(torch.ones((steps, steps), dtype=dtype, device=device))  # a matmul beats cumsum
+    yaw = (running_sum @ yaw_step).add_(yaw0)  # at t_1 .. t_S
+    heading = yaw - 0.5 * yaw_step  # mid-point of each step
+    step_length = speed[:, :-1] * dt
+    x = (running_sum @ (step_length * torch.cos(heading))).add_(x0)
+    y = (running_sum @ (step_length * torch.sin(heading))).add_(y0)
+    lean = torch.atan(speed * speed * tan_steer * (1.0 / (GRAVITY * bike.wheelbase)))
+    # The lean rate is counted from the bike's actual lean, even where its steering lies outside the window.
+    lean[:, 0] = bike.lean(v0[:, 0], steer0[:, 0]) if start_lean is None else start_lean[:, None]
+    max_abs_lean = lean[:, 1:].abs().amax(dim=1)
+    max_lean_rate = torch.diff(lean, dim=1).abs_().amax(dim=1) / dt
+    feasible = (max_abs_lean <= bike.max_lean + 1e-5) & (max_lean_rate <= bike.max_lean_rate + 1e-5)
+    return Rollouts(
+        x=x,
+        y=y,
+        yaw=yaw,
+        speed=speed[:, 1:],
+        steer=steer[:, 1:],
+        lean=lean[:, 1:],
+        max_abs_lean=max_abs_lean,
+        feasible=feasible,
+    )

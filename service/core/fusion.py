@@ -1,0 +1,194 @@
+"""Risk-map fusion: the paper's multi-factor hazard cost (§IV-B), pixel by pixel.
+
+Inside hazard i's mask ``M_i``::
+
+    C_i = α_vlm·c_vlm_i + α_area·σ(κ_a(|M_i|/(H·W) − η_a)) + α_conf·p_i + α_depth·min(1, d_i/d_ref)
+
+clipped to ``[0, C_max]``; ``C_risk = max_i C_i`` and 0 outside every mask.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from service.core.errors import InputError, require_finite, require_finite_fields
+
+
+@dataclass(frozen=True)
+class FusionWeights:
+    """The coefficients of the hazard cost. The paper gives no values; these defaults are ours.
+
+    The four factors each lie in [0, 1]. The contextual and depth factors get full weight because they carry
+    what matters to a rider (what the hazard is, how deep it is); area and detector confidence get half, as
+    they mostly say how sure and how big. ``C_max`` is their sum, so with the defaults nothing is clipped.
+    """
+
+    alpha_vlm: float = 1.0
+    alpha_area: float = 0.5
+    alpha_conf: float = 0.5
+    alpha_depth: float = 1.0
+    kappa_area: float = 500.0
+    """Sigmoid slope. With η_a below: 0.1 % of the frame (a small pothole 15 m ahead) scores 0.12, 1 % 0.92."""
+    eta_area: float = 0.005
+    """Area ratio that scores 0.5: half a percent of a 640×360 frame is a ~1 m pothole about 8 m ahead."""
+    depth_ref_m: float = 0.10
+    """Depth that saturates the depth factor: a 10 cm hole can bend a rim or unseat a rider."""
+    c_max: float = 3.0
+
+    def __post_init__(self) -> None:
+        require_finite_fields(self, "fusion")
+        if self.depth_ref_m <= 0:
+            raise InputError("fusion.depth_ref_m", "must be > 0")
+        if self.c_max <= 0:
+            raise InputError("fusion.c_max", "must be > 0")
+
+    def without_vlm(self) -> FusionWeights:
+        """The paper's "w/o VLM" ablation: the contextual term switched off."""
+        return replace(self, alpha_vlm=0.0)
+
+
+@dataclass(frozen=True)
+class Hazard:
+    """One segmented hazard: its mask and the per-hazard inputs of the cost."""
+
+    label: str
+    mask: torch.Tensor | np.ndarray
+    """Boolean (H, W), aligned with the frame."""
+    vlm_risk: float
+    """Contextual risk from the reasoner, in [0, 1]."""
+    confidence: float
+    """Detection confidence of the segmenter, in [0, 1]."""
+    depth_m: float | None = None
+    """Depth below the fitted road plane in metres; None when unknown (no depth data, or the fit failed)."""
+
+
+@dataclass(frozen=True)
+class HazardBreakdown:
+    """Every factor of one hazard's cost, for people and for the API."""
+
+    label: str
+    vlm_score: float
+    area_ratio: float
+    area_score: float
+    confidence_score: float
+    depth_m: float | None
+    depth_score: float
+    total: float
+    """``C_i`` after clipping to [0, C_max]."""
+    pixels: int
+    bbox: tuple[int, int, int, int] | None
+    """``(u_min, v_min, u_max, v_max)`` inclusive, or None for an empty mask."""
+
+
+@dataclass(frozen=True)
+class RiskMap:
+    cost: torch.Tensor
+    """(H, W) float32 in [0, max_cost]."""
+    max_cost: float
+    hazards: list[HazardBreakdown]
+
+
+def area_score(area_ratio: float, weights: FusionWeights) -> float:
+    """The sigmoid area factor ``σ(κ_a(ratio − η_a))``, written to stay finite for any slope."""
+    z = weights.kappa_area * (area_ratio - weights.eta_area)
+    if z >= 0:
+        return 1.0 / (1.0 + math.exp(-z))
+    e = math.exp(z)
+    return e / (1.0 + e)
+
+
+def _unit_interval(field: str, value: float) -> float:
+    number = require_finite(field, value)
+    if not 0.0 <= number <= 1.0:
+        raise InputError(field, f"must lie in [0, 1], got {number}")
+    return number
+
+
+@dataclass(frozen=True)
+class _MaskStats:
+    pixels: int
+    bbox: tuple[int, int, int, int] | None
+
+
+def _mask_stats(masks: torch.Tensor) -> list[_MaskStats]:
+    """Pixel count and bounding box of each of ``masks (N, H, W)``, in a few batched reductions."""
+    as_bytes = masks.view(torch.uint8)  # byte reductions are far faster than bool ones on CPU
+    rows, cols = as_bytes.amax(dim=2), as_bytes.amax(dim=1)
+    height, width = masks.shape[1:]
+    table = torch.stack(
+        (
+            as_bytes.sum(dim=(1, 2), dtype=torch.int64),
+            cols.argmax(dim=1),
+            rows.argmax(dim=1),
+            width - 1 - cols.flip(1).argmax(dim=1),
+            height - 1 - rows.flip(1).argmax(dim=1),
+        ),
+        dim=1,
+    ).tolist()
+    return [_MaskStats(row[0], tuple(row[1:]) if row[0] else None) for row in table]  # type: ignore[arg-type]
+
+
+def _score(index: int, hazard: Hazard, stats: _MaskStats, frame_pixels: int, weights: FusionWeights) -> HazardBreakdown:
+    field = f"hazards[{index}]"
+    vlm = _unit_interval(f"{field}.vlm_risk", hazard.vlm_risk)
+    confidence = _unit_interval(f"{field}.confidence", hazard.confidence)
+    depth_score = 0.0
+    if hazard.depth_m is not None:
+        depth = require_finite(f"{field}.depth_m", hazard.depth_m)
+        if depth < 0:
+            raise InputError(f"{field}.depth_m", "depth below the road plane cannot be negative")
+        depth_score = min(1.0, depth / weights.depth_ref_m)
+    ratio = stats.pixels / frame_pixels
+    area = area_score(ratio, weights)
+    raw = (
+        weights.alpha_vlm * vlm
+        + weights.alpha_area * area
+        + weights.alpha_conf * confidence
+        + weights.alpha_depth * depth_score
+    )
+    return HazardBreakdown(
+        label=hazard.label,
+        vlm_score=vlm,
+        area_ratio=ratio,
+        area_score=area,
+        confidence_score=confidence,
+        depth_m=hazard.depth_m,
+        depth_score=depth_score,
+        total=min(max(raw, 0.0), weights.c_max),
+        pixels=stats.pixels,
+        bbox=stats.bbox,
+    )
+
+
+def fuse_risk_map(
+    hazards: Sequence[Hazard],
+    height: int,
+    width: int,
+    weights: FusionWeights = FusionWeights(),
+    device: torch.device | str = "cpu",
+) -> RiskMap:
+    """Fuse hazards into the per-pixel risk map ``C_risk`` (H, W) and a per-hazard breakdown."""
+    if height <= 0 or width <= 0:
+        raise InputError("image", f"image size must be positive, got {width}x{height}")
+    masks: list[torch.Tensor] = []
+    for index, hazard in enumerate(hazards):
+        mask = torch.as_tensor(hazard.mask, device=device)
+        if tuple(mask.shape) != (height, width):
+            raise InputError(
+                f"hazards[{index}].mask", f"shape {list(mask.shape)} does not match the image {[height, width]}"
+            )
+        masks.append(mask if mask.dtype == torch.bool else mask != 0)
+    cost = torch.zeros((height, width), dtype=torch.float32, device=device)
+    if not masks:
+        return RiskMap(cost=cost, max_cost=weights.c_max, hazards=[])
+    stats = _mask_stats(torch.stack(masks))
+    breakdown = [_score(i, h, stat, height * width, weights) for i, (h, stat) in enumerate(zip(hazards, stats))]
+    # Painting in ascending cost order leaves every pixel with the largest C_i of the masks covering it.
+    for index in sorted(range(len(masks)), key=lambda i: breakdown[i].total):
+        cost.masked_fill_(masks[index], breakdown[index].total)
+    return RiskMap(cost=cost, max_cost=weights.c_max, hazards=breakdown)

@@ -1,0 +1,408 @@
+"""The risk-aware Dynamic Window Approach planner of the paper (§IV-C), vectorized over rollouts and requests.
+
+For each request: the window of ``(a, δ̇)`` reachable from the current state is sampled on a grid (plus
+optional seeded random samples), every rollout is simulated, projected into the frame's image and scored by
+the critics, and the cheapest feasible one is recommended. The paper's three set-ups are all one planner:
+plain DWA (no risk map), the "w/o VLM" risk map, and the full risk map.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+
+import torch
+
+from service.core.camera import Extrinsics, Intrinsics
+from service.core.critics import DEFAULT_CRITICS, Critic, RolloutBatch, Score
+from service.core.dynamics import BikeParams, Rollouts, simulate
+from service.core.errors import InputError, require_finite, require_finite_fields
+from service.core.risk_sampling import grid_homography, sample_body_risk
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """β of each critic. Goal distance is in metres and risk in cost units, so risk weighs more: a hazard
+    crossed by a few of 30 waypoints must outweigh the few centimetres of goal distance a swerve costs."""
+
+    goal: float = 1.0
+    speed: float = 0.5
+    risk: float = 20.0
+    lean: float = 0.5
+    obstacle: float = 10.0
+
+    def __post_init__(self) -> None:
+        require_finite_fields(self, "planner.weights")
+        for item in fields(self):
+            if getattr(self, item.name) < 0:
+                raise InputError(f"planner.weights.{item.name}", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class Bound:
+    low: float
+    high: float
+
+
+PLANNER_BOUNDS: dict[str, Bound] = {
+    "horizon_s": Bound(0.5, 10.0),
+    "dt": Bound(0.02, 0.5),
+    "accel_samples": Bound(1, 101),
+    "steer_rate_samples": Bound(1, 101),
+    "random_samples": Bound(0, 20_000),
+    "lateral_samples": Bound(1, 9),
+    "desired_speed": Bound(0.0, 80.0),
+    "obstacle_influence_m": Bound(0.1, 50.0),
+    "seed": Bound(0, 2**31 - 1),
+}
+"""What a request may set; the planner refuses values outside these, naming the field."""
+
+MAX_STEPS = 200
+_INTEGER_FIELDS = frozenset({"accel_samples", "steer_rate_samples", "random_samples", "lateral_samples", "seed"})
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    horizon_s: float = 3.0
+    dt: float = 0.1
+    accel_samples: int = 21
+    steer_rate_samples: int = 21
+    random_samples: int = 0
+    lateral_samples: int = 3
+    """Points across the body sampled at each waypoint (odd): 3 = both edges and the centre line."""
+    desired_speed: float = 13.9
+    """The paper's v_max (m/s): 50 km/h, a town road."""
+    obstacle_influence_m: float = 2.0
+    seed: int = 0
+    weights: CostWeights = field(default_factory=CostWeights)
+
+    def __post_init__(self) -> None:
+        for name, bound in PLANNER_BOUNDS.items():
+            value = require_finite(f"planner.{name}", getattr(self, name))
+            if not bound.low <= value <= bound.high:
+                raise InputError(f"planner.{name}", f"must lie in [{bound.low:g}, {bound.high:g}], got {value:g}")
+            if name in _INTEGER_FIELDS and value != int(value):
+                raise InputError(f"planner.{name}", f"must be a whole number, got {value:g}")
+        if self.lateral_samples % 2 == 0:
+            raise InputError("planner.lateral_samples", "must be odd, so that the centre line is one of them")
+        if self.steps > MAX_STEPS:
+            raise InputError("planner.horizon_s", f"horizon_s / dt gives {self.steps} steps; at most {MAX_STEPS}")
+
+    @property
+    def steps(self) -> int:
+        return max(1, round(self.horizon_s / self.dt))
+
+    @property
+    def rollouts(self) -> int:
+        return int(self.accel_samples) * int(self.steer_rate_samples) + int(self.random_samples)
+
+
+@dataclass(frozen=True)
+class BikeState:
+    x: float
+    y: float
+    yaw: float
+    v: float
+    steer: float
+    lean: float | None = None
+    """Measured lean (> 0 left); when given, the first step's lean rate is checked against it."""
+
+    def __post_init__(self) -> None:
+        require_finite_fields(
+            self, "state", ["x", "y", "yaw", "v", "steer", *(["lean"] if self.lean is not None else [])]
+        )
+        if self.v < 0:
+            raise InputError("state.v", "speed must be >= 0 (the bike does not ride backwards)")
+        if abs(self.steer) >= math.pi / 2:
+            raise InputError("state.steer", "steering angle must lie strictly within ±90°")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    x: float
+    y: float
+    radius: float
+
+    def __post_init__(self) -> None:
+        require_finite_fields(self, "obstacles")
+        if self.radius <= 0:
+            raise InputError("obstacles.radius", "must be > 0")
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    state: BikeState
+    goal_x: float
+    goal_y: float
+    intrinsics: Intrinsics
+    extrinsics: Extrinsics
+    risk_map: torch.Tensor | None = None
+    """(H, W) cost in the image of the frame whose camera is given; None = the plain DWA baseline."""
+    obstacles: Sequence[Obstacle] = ()
+    config: PlannerConfig = field(default_factory=PlannerConfig)
+
+    def __post_init__(self) -> None:
+        require_finite("goal.x", self.goal_x)
+        require_finite("goal.y", self.goal_y)
+        if self.risk_map is not None:
+            if self.risk_map.ndim != 2 or min(self.risk_map.shape) < 2:
+                raise InputError("riskmap", f"must be an (H, W) map of at least 2x2, got {list(self.risk_map.shape)}")
+            if not bool(torch.isfinite(self.risk_map).all()):
+                raise InputError("riskmap", "must contain only finite costs")
+
+
+@dataclass(frozen=True)
+class TrajectoryPoint:
+    x: float
+    y: float
+    yaw: float
+    v: float
+    steer: float
+    lean: float
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    accel: float
+    steer_rate: float
+    cost: dict[str, float]
+    """``total`` and each critic's weighted contribution (they add up to ``total``)."""
+    terms: dict[str, float]
+    """Each critic's unweighted ψ."""
+    trajectory: list[TrajectoryPoint]
+    feasible: bool
+    feasible_rollouts: int
+    rollouts: int
+    message: str
+
+
+class Planner:
+    """Plans on one device; ``plan_batch`` plans many independent requests in one vectorized call."""
+
+    def __init__(
+        self,
+        bike: BikeParams = BikeParams(),
+        device: torch.device | str = "cpu",
+        critics: Sequence[Critic] = DEFAULT_CRITICS,
+    ) -> None:
+        self.bike = bike
+        self.device = torch.device(device)
+        self.critics = tuple(critics)
+
+    def plan(self, request: PlanRequest) -> PlanResult:
+        return self.plan_batch([request])[0]
+
+    def plan_batch(self, requests: Sequence[PlanRequest]) -> list[PlanResult]:
+        """Requests that share a rollout layout (steps, dt, sample counts, map size) run as one batch."""
+        results: list[PlanResult | None] = [None] * len(requests)
+        groups: dict[tuple[object, ...], list[int]] = {}
+        for index, request in enumerate(requests):
+            groups.setdefault(_layout(request), []).append(index)
+        with torch.inference_mode():
+            for indices in groups.values():
+                for index, result in zip(indices, self._plan_group([requests[i] for i in indices])):
+                    results[index] = result
+        return [result for result in results if result is not None]
+
+    def _plan_group(self, requests: Sequence[PlanRequest]) -> list[PlanResult]:
+        config = requests[0].config
+        dtype, device = torch.float32, self.device
+        start = self._start(requests)
+        accel, steer_rate = self.candidate_controls(requests)
+        rollouts = simulate(
+            self.bike, start, accel, steer_rate, config.dt, config.steps, self._start_lean(requests, start)
+        )
+        batch = self._batch(requests, rollouts)
+        weights = [
+            torch.tensor([getattr(r.config.weights, c.name) for r in requests], dtype=dtype, device=device)
+            for c in self.critics
+        ]
+        scores = [critic.evaluate(batch) for critic in self.critics]
+        total = sum(weight[:, None] * score.cost for weight, score in zip(weights, scores))
+        feasible = torch.ones_like(total, dtype=torch.bool)
+        for score in scores:
+            if score.feasible is not None:
+                feasible &= score.feasible
+        sampled = feasible[:, :-1]  # the last rollout is the brake-straight fallback, not a sample
+        best = torch.where(sampled, total[:, :-1], torch.full_like(total[:, :-1], float("inf"))).argmin(dim=1)
+        any_feasible = sampled.any(dim=1)
+        fallback = torch.full_like(best, total.shape[1] - 1)
+        chosen = torch.where(any_feasible, best, fallback)
+        return self._results(requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen)
+
+    def _start(self, requests: Sequence[PlanRequest]) -> torch.Tensor:
+        states = [[r.state.x, r.state.y, r.state.yaw, r.state.v, r.state.steer] for r in requests]
+        return torch.tensor(states, dtype=torch.float32, device=self.device)
+
+    def candidate_controls(self, requests: Sequence[PlanRequest]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sampled ``(a, δ̇)`` of requests sharing a layout, ``(B, R + 1)`` each: the grid over the dynamic
+        window, the random samples, then the brake-straight fallback.
+
+        The window is what the bike can reach from its state: accelerations that keep the speed within
+        ``[0, v_max]`` over the horizon (within the brake and throttle limits), and steering rates within the
+        rider's limit and the one that keeps the lean rate in bounds at the current speed.
+        """
+        start = self._start(requests)
+        config = requests[0].config
+        dtype, device, bike = start.dtype, start.device, self.bike
+        horizon = config.steps * config.dt
+        speed, steer = start[:, 3], start[:, 4]
+        desired = torch.tensor([r.config.desired_speed for r in requests], dtype=dtype, device=device)
+        accel_low = torch.clamp(-speed / horizon, min=-bike.max_brake)
+        accel_high = ((desired - speed) / horizon).clamp(-bike.max_brake, bike.max_accel).maximum(accel_low)
+        rate_limit = bike.steer_rate_limit(speed)
+
+        accel_grid = _unit_grid(config.accel_samples, dtype, device)
+        rate_grid = _unit_grid(config.steer_rate_samples, dtype, device)
+        accel_unit = accel_grid.repeat_interleave(len(rate_grid)).expand(len(requests), -1)
+        rate_unit = rate_grid.repeat(len(accel_grid)).expand(len(requests), -1)
+        if config.random_samples:
+            random_units = [self._random_units(r.config, dtype) for r in requests]
+            accel_unit = torch.cat((accel_unit, torch.stack([u[0] for u in random_units])), dim=1)
+            rate_unit = torch.cat((rate_unit, torch.stack([u[1] for u in random_units])), dim=1)
+        accel = accel_low[:, None] + (accel_high - accel_low)[:, None] * accel_unit
+        steer_rate = rate_limit[:, None] * (2.0 * rate_unit - 1.0)
+        # Fallback: brake as hard as the window allows and steer back toward straight.
+        straighten = (-steer / horizon).clamp(-bike.max_steer_rate, bike.max_steer_rate)
+        accel = torch.cat((accel, accel_low[:, None]), dim=1)
+        steer_rate = torch.cat((steer_rate, straighten[:, None]), dim=1)
+        return accel, steer_rate
+
+    def _random_units(self, config: PlannerConfig, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        generator = torch.Generator().manual_seed(int(config.seed))
+        units = torch.rand((2, int(config.random_samples)), generator=generator, dtype=dtype)
+        return units[0].to(self.device), units[1].to(self.device)
+
+    def _start_lean(self, requests: Sequence[PlanRequest], start: torch.Tensor) -> torch.Tensor | None:
+        """The lean the first step's lean rate is measured from: the measured one where the request gives it."""
+        measured = [r.state.lean for r in requests]
+        if all(lean is None for lean in measured):
+            return None
+        model = self.bike.lean(start[:, 3], start[:, 4])
+        given = torch.tensor(
+            [math.nan if lean is None else lean for lean in measured], dtype=start.dtype, device=start.device
+        )
+        return torch.where(torch.isnan(given), model, given)
+
+    def _batch(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> RolloutBatch:
+        config, dtype, device = requests[0].config, torch.float32, self.device
+        waypoint_risk = None
+        if requests[0].risk_map is not None:
+            maps = torch.stack([r.risk_map for r in requests if r.risk_map is not None]).to(device, dtype)
+            height, width = maps.shape[-2:]
+            homography = torch.stack(
+                [
+                    grid_homography(
+                        r.intrinsics.tensor(device, torch.float64),
+                        r.extrinsics.tensor(device, torch.float64),
+                        height,
+                        width,
+                    )
+                    for r in requests
+                ]
+            ).to(dtype)
+            waypoint_risk = sample_body_risk(
+                maps.unsqueeze(1),
+                homography,
+                rollouts.x,
+                rollouts.y,
+                rollouts.yaw,
+                self.bike.width,
+                int(config.lateral_samples),
+            )
+        most = max((len(r.obstacles) for r in requests), default=0)
+        obstacles = torch.zeros((len(requests), most, 3), dtype=dtype, device=device)
+        obstacle_valid = torch.zeros((len(requests), most), dtype=torch.bool, device=device)
+        for row, request in enumerate(requests):
+            for column, obstacle in enumerate(request.obstacles):
+                obstacles[row, column] = torch.tensor([obstacle.x, obstacle.y, obstacle.radius])
+                obstacle_valid[row, column] = True
+        return RolloutBatch(
+            rollouts=rollouts,
+            bike=self.bike,
+            goal=torch.tensor([[r.goal_x, r.goal_y] for r in requests], dtype=dtype, device=device),
+            desired_speed=torch.tensor([[r.config.desired_speed] for r in requests], dtype=dtype, device=device),
+            waypoint_risk=waypoint_risk,
+            obstacles=obstacles,
+            obstacle_valid=obstacle_valid,
+            obstacle_influence_m=torch.tensor(
+                [[r.config.obstacle_influence_m] for r in requests], dtype=dtype, device=device
+            ),
+        )
+
+    def _results(
+        self,
+        requests: Sequence[PlanRequest],
+        accel: torch.Tensor,
+        steer_rate: torch.Tensor,
+        rollouts: Rollouts,
+        weights: Sequence[torch.Tensor],
+        scores: Sequence[Score],
+        total: torch.Tensor,
+        sampled_feasible: torch.Tensor,
+        chosen: torch.Tensor,
+    ) -> list[PlanResult]:
+        rows = torch.arange(len(requests), device=chosen.device)
+        path_names = ("x", "y", "yaw", "speed", "steer", "lean")
+        # One transfer off the device for the whole batch.
+        accel_c, rate_c, total_c, terms_c, weights_c, path_c, feasible_c = (
+            tensor.cpu()
+            for tensor in (
+                accel[rows, chosen],
+                steer_rate[rows, chosen],
+                total[rows, chosen],
+                torch.stack([score.cost[rows, chosen] for score in scores], dim=1),
+                torch.stack(list(weights), dim=1),
+                torch.stack([getattr(rollouts, name)[rows, :, chosen] for name in path_names], dim=1),
+                sampled_feasible.sum(dim=1),
+            )
+        )
+        names = [critic.name for critic in self.critics]
+        results = []
+        for b, request in enumerate(requests):
+            feasible_count = int(feasible_c[b])
+            terms = dict(zip(names, terms_c[b].tolist()))
+            cost = {"total": float(total_c[b])}
+            cost.update({name: weight * terms[name] for name, weight in zip(names, weights_c[b].tolist())})
+            trajectory = [TrajectoryPoint(*point) for point in path_c[b].T.tolist()]
+            results.append(
+                PlanResult(
+                    accel=float(accel_c[b]),
+                    steer_rate=float(rate_c[b]),
+                    cost=cost,
+                    terms=terms,
+                    trajectory=trajectory,
+                    feasible=feasible_count > 0,
+                    feasible_rollouts=feasible_count,
+                    rollouts=request.config.rollouts,
+                    message=(
+                        f"best of {feasible_count} feasible rollouts"
+                        if feasible_count
+                        else "no feasible rollout: braking straight"
+                    ),
+                )
+            )
+        return results
+
+
+def _unit_grid(count: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``count`` evenly spaced points across [0, 1]; a single sample sits mid-window."""
+    if count == 1:
+        return torch.full((1,), 0.5, dtype=dtype, device=device)
+    return torch.linspace(0.0, 1.0, int(count), dtype=dtype, device=device)
+
+
+def _layout(request: PlanRequest) -> tuple[object, ...]:
+    """Requests with equal layouts can share tensors: same steps and dt, sample counts and map size."""
+    config = request.config
+    map_shape = None if request.risk_map is None else tuple(request.risk_map.shape)
+    return (
+        config.steps,
+        config.dt,
+        config.accel_samples,
+        config.steer_rate_samples,
+        config.random_samples,
+        config.lateral_samples,
+        map_shape,
+    )

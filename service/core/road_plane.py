@@ -1,0 +1,146 @@
+"""Pothole depth from a metric depth image: a RANSAC road plane around each hazard, then depth below it.
+
+The depth image holds z-depth along the optical axis in metres (as a depth camera or CARLA gives it).
+Pixels that are not finite or not positive count as missing. Depth is never invented: when there is no depth,
+or no trustworthy plane, the estimate says *unknown* (``depth_m is None``) and why.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from service.core.camera import Intrinsics, backproject_depth
+from service.core.errors import InputError
+
+
+@dataclass(frozen=True)
+class RoadPlaneParams:
+    ring_px: int = 24
+    """Width of the ring of road pixels around a mask that the local plane is fitted to."""
+    iterations: int = 128
+    inlier_threshold_m: float = 0.02
+    min_ring_points: int = 60
+    min_inlier_ratio: float = 0.5
+    max_fit_points: int = 4000
+    """Ring points beyond this are subsampled: the plane needs a few thousand, not all."""
+    depth_quantile: float = 0.95
+    """The robust maximum: a high quantile of depth below the plane, so that a few noisy pixels do not rule."""
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class DepthEstimate:
+    depth_m: float | None
+    status: str
+    """``ok``, or why the depth is unknown: ``no-depth``, ``too-few-road-points``, ``plane-fit-failed``,
+    ``no-depth-in-mask``."""
+    inlier_ratio: float | None = None
+
+
+@dataclass(frozen=True)
+class Plane:
+    """``normal · p + offset = 0`` in the camera frame, the normal unit length and pointing at the camera."""
+
+    normal: torch.Tensor
+    offset: float
+    inlier_ratio: float
+
+
+def fit_plane_ransac(points: torch.Tensor, params: RoadPlaneParams, generator: torch.Generator) -> Plane | None:
+    """RANSAC over ``points (N, 3)``, refined by least squares on the inliers of the best candidate."""
+    count = points.shape[0]
+    if count < 3:
+        return None
+    if count > params.max_fit_points:
+        points = points[torch.randperm(count, generator=generator)[: params.max_fit_points]]
+        count = points.shape[0]
+    samples = points[torch.randint(count, (params.iterations, 3), generator=generator)]
+    normals = torch.linalg.cross(samples[:, 1] - samples[:, 0], samples[:, 2] - samples[:, 0])
+    lengths = normals.norm(dim=1, keepdim=True)
+    usable = lengths.squeeze(1) > 1e-9
+    if not usable.any():
+        return None
+    normals = normals[usable] / lengths[usable]
+    offsets = -(normals * samples[usable, 0]).sum(dim=1)
+    distances = (points @ normals.T + offsets).abs()
+    best = int((distances < params.inlier_threshold_m).sum(dim=0).argmax())
+    inliers = points[distances[:, best] < params.inlier_threshold_m]
+    if inliers.shape[0] < 3:
+        return None
+    centroid = inliers.mean(dim=0)
+    normal = torch.linalg.svd(inliers - centroid, full_matrices=False).Vh[-1]
+    offset = -float(normal @ centroid)
+    if offset < 0:  # orient the normal toward the camera, at the origin of its own frame
+        normal, offset = -normal, -offset
+    ratio = float(((points @ normal + offset).abs() < params.inlier_threshold_m).float().mean())
+    return Plane(normal=normal, offset=offset, inlier_ratio=ratio)
+
+
+def _ring(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    """Pixels within ``radius`` (square) of the mask but outside it; the dilation runs on the mask's bounding
+    box only, as two separable max-pools."""
+    rows = torch.nonzero(mask.any(dim=1)).flatten()
+    cols = torch.nonzero(mask.any(dim=0)).flatten()
+    top, bottom = max(int(rows[0]) - radius, 0), int(rows[-1]) + radius + 1
+    left, right = max(int(cols[0]) - radius, 0), int(cols[-1]) + radius + 1
+    window = mask[top:bottom, left:right].float()[None, None]
+    window = F.max_pool2d(window, (1, 2 * radius + 1), stride=1, padding=(0, radius))
+    window = F.max_pool2d(window, (2 * radius + 1, 1), stride=1, padding=(radius, 0))
+    ring = torch.zeros_like(mask)
+    ring[top:bottom, left:right] = window[0, 0] > 0
+    return ring & ~mask
+
+
+def estimate_hazard_depths(
+    depth: torch.Tensor | np.ndarray | None,
+    masks: Sequence[torch.Tensor | np.ndarray],
+    intrinsics: Intrinsics,
+    params: RoadPlaneParams = RoadPlaneParams(),
+) -> list[DepthEstimate]:
+    """Depth of each hazard below its local road plane (one estimate per mask, in order)."""
+    if depth is None:
+        return [DepthEstimate(None, "no-depth") for _ in masks]
+    depth_map = torch.as_tensor(depth, dtype=torch.float32)
+    if depth_map.ndim != 2:
+        raise InputError("depth", f"must be a single-channel image, got shape {list(depth_map.shape)}")
+    bool_masks = [torch.as_tensor(mask, device=depth_map.device) != 0 for mask in masks]
+    for index, mask in enumerate(bool_masks):
+        if mask.shape != depth_map.shape:
+            raise InputError(
+                "depth", f"size {list(depth_map.shape)} does not match hazard {index}'s mask {list(mask.shape)}"
+            )
+    valid = torch.isfinite(depth_map) & (depth_map > 0)
+    points = backproject_depth(torch.where(valid, depth_map, torch.zeros_like(depth_map)), intrinsics.tensor())
+    any_hazard = torch.zeros_like(valid)
+    for mask in bool_masks:
+        any_hazard |= mask
+    road = valid & ~any_hazard
+    generator = torch.Generator().manual_seed(params.seed)
+    return [_estimate_one(mask, road, valid, points, params, generator) for mask in bool_masks]
+
+
+def _estimate_one(
+    mask: torch.Tensor,
+    road: torch.Tensor,
+    valid: torch.Tensor,
+    points: torch.Tensor,
+    params: RoadPlaneParams,
+    generator: torch.Generator,
+) -> DepthEstimate:
+    inside = mask & valid
+    if not inside.any():
+        return DepthEstimate(None, "no-depth-in-mask")
+    ring = _ring(mask, params.ring_px) & road
+    if int(ring.sum()) < params.min_ring_points:
+        return DepthEstimate(None, "too-few-road-points")
+    plane = fit_plane_ransac(points[ring], params, generator)
+    if plane is None or plane.inlier_ratio < params.min_inlier_ratio:
+        return DepthEstimate(None, "plane-fit-failed", None if plane is None else plane.inlier_ratio)
+    below = -(points[inside] @ plane.normal + plane.offset)
+    depth = max(0.0, float(torch.quantile(below, params.depth_quantile)))
+    return DepthEstimate(depth, "ok", plane.inlier_ratio)

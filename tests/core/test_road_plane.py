@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+
+from service.core.errors import InputError
+from service.core.road_plane import RoadPlaneParams, estimate_hazard_depths
+from service.synthetic import Pothole, road_scene
+
+POTHOLE = Pothole(x=9.0, y=0.3, semi_x=0.6, semi_y=0.4, depth=0.08)
+
+
+@pytest.mark.parametrize("noise_m", [0.0, 0.003])
+def test_an_8cm_pothole_measures_8cm(noise_m):
+    scene = road_scene([POTHOLE, Pothole(15.0, -1.5, 1.0, 0.6, 0.03)], noise_m=noise_m, seed=1)
+    deep, shallow = estimate_hazard_depths(scene.depth, scene.masks, scene.intrinsics)
+    assert deep.status == "ok" and deep.depth_m == pytest.approx(0.08, abs=0.01)
+    assert shallow.status == "ok" and shallow.depth_m == pytest.approx(0.03, abs=0.01)
+    assert deep.inlier_ratio > 0.9
+
+
+def test_a_flat_patch_has_zero_depth():
+    scene = road_scene([Pothole(9.0, 0.0, 0.5, 0.4, 0.0)], noise_m=0.002)
+    (estimate,) = estimate_hazard_depths(scene.depth, scene.masks, scene.intrinsics)
+    assert estimate.status == "ok" and estimate.depth_m < 0.01
+
+
+def test_no_depth_means_unknown_not_zero():
+    scene = road_scene([POTHOLE])
+    (estimate,) = estimate_hazard_depths(None, scene.masks, scene.intrinsics)
+    assert estimate.depth_m is None and estimate.status == "no-depth"
+
+
+def test_missing_road_depth_around_the_hazard_means_unknown():
+    scene = road_scene([POTHOLE])
+    depth = np.where(scene.masks[0], scene.depth, 0.0)  # only the pothole itself has depth
+    (estimate,) = estimate_hazard_depths(depth, scene.masks, scene.intrinsics)
+    assert estimate.depth_m is None and estimate.status == "too-few-road-points"
+
+
+def test_a_road_that_is_no_plane_fails_the_fit():
+    scene = road_scene([POTHOLE])
+    rng = np.random.default_rng(0)
+    depth = scene.depth * rng.uniform(0.5, 1.5, scene.depth.shape).astype(np.float32)
+    (estimate,) = estimate_hazard_depths(depth, scene.masks, scene.intrinsics, RoadPlaneParams(min_inlier_ratio=0.5))
+    assert estimate.depth_m is None and estimate.status == "plane-fit-failed"
+
+
+def test_mask_without_valid_depth_is_unknown():
+    scene = road_scene([POTHOLE])
+    depth = np.where(scene.masks[0], np.nan, scene.depth)
+    (estimate,) = estimate_hazard_depths(depth, scene.masks, scene.intrinsics)
+    assert estimate.status == "no-depth-in-mask"
+
+
+def test_depth_of_the_wrong_size_is_refused():
+    scene = road_scene([POTHOLE])
+    with pytest.raises(InputError) as error:
+        estimate_hazard_depths(scene.depth[:-1], scene.masks, scene.intrinsics)
+    assert error.value.field == "depth"
