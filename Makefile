@@ -1,0 +1,28 @@
+# The README's two commands: `make demo` and `make test`. Both set up .venv on first use.
+PYTHON ?= python3
+VENV ?= .venv
+# The CPU build by default. GPU users: install PyTorch's CUDA build into .venv first, then `make TORCH_SPEC=`.
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+
+.PHONY: install demo test lint bench
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(if $(TORCH_SPEC),$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)")
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+demo: install
+	$(BIN)/aras demo
+
+lint: install
+	$(BIN)/ruff check service tests
+
+test: lint
+	$(BIN)/python -m pytest
+
+bench: install
+	$(BIN)/aras bench planner --json

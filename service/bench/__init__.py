@@ -1,0 +1,1 @@
+"""Benchmarks, run as ``aras bench ...``: they print figures, and no test times anything."""

@@ -1,0 +1,101 @@
+"""The planner's cost written the straightforward way: one rollout at a time, one step at a time, in Python.
+
+It is what a PythonRobotics-style DWA does, with the same dynamics, projection, width-aware bilinear sampling
+and critics as ``service.core.planner``. The benchmark times it against the vectorized planner, and the tests
+check that both give the same costs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.core.camera import NEAR_PLANE_M
+from service.core.dynamics import GRAVITY, BikeParams
+from service.core.planner import PlanRequest
+
+
+@dataclass(frozen=True)
+class ReferenceScore:
+    total: float
+    terms: dict[str, float]
+    feasible: bool
+
+
+def _bilinear(cost: np.ndarray, u: float, v: float) -> float:
+    """Bilinear sample at pixel ``(u, v)`` with zeros outside the image (grid_sample's zero padding)."""
+    height, width = cost.shape
+    u0, v0 = math.floor(u), math.floor(v)
+    fu, fv = u - u0, v - v0
+    total = 0.0
+    for du, dv, weight in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+        col, row = u0 + du, v0 + dv
+        if 0 <= col < width and 0 <= row < height:
+            total += weight * float(cost[row, col])
+    return total
+
+
+def _project(K: np.ndarray, T_cw: np.ndarray, x: float, y: float) -> tuple[float, float] | None:
+    cam_x, cam_y, cam_z = T_cw[:3, 0] * x + T_cw[:3, 1] * y + T_cw[:3, 3]
+    if cam_z <= NEAR_PLANE_M:
+        return None
+    return K[0, 0] * cam_x / cam_z + K[0, 2], K[1, 1] * cam_y / cam_z + K[1, 2]
+
+
+def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_rate: float) -> ReferenceScore:
+    """Simulate and score one rollout of constant ``(accel, steer_rate)``."""
+    config, state = request.config, request.state
+    K, T_cw = request.intrinsics.matrix(), np.asarray(request.extrinsics.matrix)
+    cost_map = None if request.risk_map is None else request.risk_map.detach().cpu().numpy()
+    lean_gain = 1.0 / (GRAVITY * bike.wheelbase)
+    half = config.lateral_samples // 2
+    offsets = [bike.width * ((i - half) / max(2 * half, 1)) for i in range(config.lateral_samples)]
+
+    def speed_and_tan(k: int) -> tuple[float, float]:
+        t = k * config.dt
+        speed = max(0.0, state.v + accel * t)
+        limit = min(
+            math.atan(bike.wheelbase * GRAVITY * math.tan(bike.max_lean) / max(speed * speed, 1e-6)), bike.max_steer
+        )
+        steer = min(max(state.steer + steer_rate * t, -limit), limit)
+        return speed, math.tan(steer)
+
+    x, y, yaw = state.x, state.y, state.yaw
+    speed, tan_steer = speed_and_tan(0)
+    lean = state.lean if state.lean is not None else math.atan(state.v**2 * math.tan(state.steer) * lean_gain)
+    max_abs_lean = max_lean_rate = risk_sum = 0.0
+    closest = math.inf
+    for k in range(config.steps):
+        yaw_step = speed * tan_steer * config.dt / bike.wheelbase
+        x += speed * config.dt * math.cos(yaw + yaw_step / 2)
+        y += speed * config.dt * math.sin(yaw + yaw_step / 2)
+        yaw += yaw_step
+        speed, tan_steer = speed_and_tan(k + 1)
+        next_lean = math.atan(speed * speed * tan_steer * lean_gain)
+        max_lean_rate = max(max_lean_rate, abs(next_lean - lean) / config.dt)
+        max_abs_lean = max(max_abs_lean, abs(next_lean))
+        lean = next_lean
+        if cost_map is not None:
+            samples = [0.0]
+            for offset in offsets:
+                pixel = _project(K, T_cw, x - offset * math.sin(yaw), y + offset * math.cos(yaw))
+                if pixel is not None:
+                    samples.append(_bilinear(cost_map, *pixel))
+            risk_sum += max(samples)
+        for obstacle in request.obstacles:
+            gap = math.hypot(x - obstacle.x, y - obstacle.y) - obstacle.radius - bike.width / 2
+            closest = min(closest, gap)
+
+    terms = {
+        "goal": math.hypot(x - request.goal_x, y - request.goal_y),
+        "speed": config.desired_speed - speed,
+        "risk": risk_sum / config.steps,
+        "lean": max_abs_lean / bike.max_lean,
+        "obstacle": 0.0 if math.isinf(closest) else max(0.0, 1.0 - max(closest, 0.0) / config.obstacle_influence_m),
+    }
+    weights = config.weights
+    total = sum(getattr(weights, name) * value for name, value in terms.items())
+    feasible = max_abs_lean <= bike.max_lean + 1e-5 and max_lean_rate <= bike.max_lean_rate + 1e-5 and closest >= 0.0
+    return ReferenceScore(total=total, terms=terms, feasible=feasible)

@@ -1,0 +1,50 @@
+"""The ``aras`` command line: ``aras demo`` and ``aras bench planner``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aras", description="ARAS: rider assistance from a front camera.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    commands.add_parser("demo", help="run the core engine on a synthetic pothole scene and print the plans")
+    bench = commands.add_parser("bench", help="benchmarks that print figures")
+    targets = bench.add_subparsers(dest="target", required=True)
+    planner = targets.add_parser("planner", help="vectorized planner vs a per-rollout Python loop")
+    planner.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
+    planner.add_argument("--repeats", type=int, default=30, help="timed runs per case (default: 30)")
+    planner.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "demo":
+        from service.demo import main as demo
+
+        return demo()
+    from service.bench.planner import run_planner_benchmark
+
+    report = run_planner_benchmark(device=args.device, repeats=max(1, args.repeats))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for case in report["cases"]:
+            print(
+                f"{case['rollouts']:>6} rollouts x {case['steps']} steps: {case['median_ms']:.3f} ms median, "
+                f"{case['us_per_rollout']:.3f} us/rollout"
+            )
+        reference = report["reference"]
+        print(
+            f"reference loop: {reference['us_per_rollout']:.1f} us/rollout; "
+            f"speed-up {report['speedup_vs_reference']:.0f}x; fusion of 8 hazards "
+            f"{report['fusion']['median_ms']:.3f} ms; device {report['device']}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
