@@ -78,12 +78,9 @@ def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_
         max_abs_lean = max(max_abs_lean, abs(next_lean))
         lean = next_lean
         if cost_map is not None:
-            samples = [0.0]
-            for offset in offsets:
-                pixel = _project(K, T_cw, x - offset * math.sin(yaw), y + offset * math.cos(yaw))
-                if pixel is not None:
-                    samples.append(_bilinear(cost_map, *pixel))
-            risk_sum += max(samples)
+            pixels = [_project(K, T_cw, x - o * math.sin(yaw), y + o * math.cos(yaw)) for o in offsets]
+            if all(pixel is not None for pixel in pixels):  # any part of the body behind the near plane: zero
+                risk_sum += max(_bilinear(cost_map, *pixel) for pixel in pixels)
         for obstacle in request.obstacles:
             gap = math.hypot(x - obstacle.x, y - obstacle.y) - obstacle.radius - bike.width / 2
             closest = min(closest, gap)

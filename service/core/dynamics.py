@@ -54,9 +54,12 @@ class BikeParams:
 
     def steer_limit(self, speed: torch.Tensor) -> torch.Tensor:
         """The largest |δ| at ``speed``: the mechanical lock, or the lean limit on curvature, whichever binds."""
-        speed_sq = (speed * speed).clamp_min(1e-6)
-        lean_bound = torch.atan(self.wheelbase * GRAVITY * math.tan(self.max_lean) / speed_sq)
-        return lean_bound.clamp(max=self.max_steer)
+        return torch.atan(self.tan_steer_limit(speed * speed))
+
+    def tan_steer_limit(self, speed_sq: torch.Tensor) -> torch.Tensor:
+        """``tan`` of ``steer_limit`` from the squared speed (|κ| = |tan δ| / L ≤ g tan φ_max / v²)."""
+        lean_bound = self.wheelbase * GRAVITY * math.tan(self.max_lean) / speed_sq.clamp_min(1e-6)
+        return lean_bound.clamp_(max=math.tan(self.max_steer))
 
     def lean(self, speed: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
         """Steady-turn lean, > 0 when leaning left (δ > 0 turns left)."""
@@ -106,10 +109,13 @@ def simulate(
     times = (torch.arange(0, steps + 1, dtype=dtype, device=device) * dt).unsqueeze(-1)  # t_0 .. t_S
     x0, y0, yaw0, v0, steer0 = (start[:, i, None, None] for i in range(5))
     speed = torch.addcmul(v0, accel.unsqueeze(1), times).clamp_min_(0.0)  # (B, S + 1, R)
-    limit = bike.steer_limit(speed)
-    steer = torch.addcmul(steer0, steer_rate.unsqueeze(1), times)
-    steer = torch.maximum(torch.minimum(steer, limit), limit.neg_())
+    speed_sq = speed * speed
+    # The steering window, clamped in the tan domain (tan is monotone within the mechanical lock, well inside
+    # ±90°): |tan δ| ≤ g L tan φ_max / v².
+    tan_limit = bike.tan_steer_limit(speed_sq)
+    steer = torch.addcmul(steer0, steer_rate.unsqueeze(1), times).clamp_(-bike.max_steer, bike.max_steer)
     tan_steer = torch.tan(steer)
+    tan_steer = torch.maximum(torch.minimum(tan_steer, tan_limit), tan_limit.neg_())
     yaw_step = speed[:, :-1] * tan_steer[:, :-1] * (dt / bike.wheelbase)
     running_sum = torch.tril(torch.ones((steps, steps), dtype=dtype, device=device))  # a matmul beats cumsum
     yaw = (running_sum @ yaw_step).add_(yaw0)  # at t_1 .. t_S
@@ -117,7 +123,7 @@ def simulate(
     step_length = speed[:, :-1] * dt
     x = (running_sum @ (step_length * torch.cos(heading))).add_(x0)
     y = (running_sum @ (step_length * torch.sin(heading))).add_(y0)
-    lean = torch.atan(speed * speed * tan_steer * (1.0 / (GRAVITY * bike.wheelbase)))
+    lean = torch.atan(speed_sq.mul_(tan_steer).mul_(1.0 / (GRAVITY * bike.wheelbase)))
     # The lean rate is counted from the bike's actual lean, even where its steering lies outside the window.
     lean[:, 0] = bike.lean(v0[:, 0], steer0[:, 0]) if start_lean is None else start_lean[:, None]
     max_abs_lean = lean[:, 1:].abs().amax(dim=1)
@@ -128,7 +134,7 @@ def simulate(
         y=y,
         yaw=yaw,
         speed=speed[:, 1:],
-        steer=steer[:, 1:],
+        steer=torch.atan(tan_steer[:, 1:]),
         lean=lean[:, 1:],
         max_abs_lean=max_abs_lean,
         feasible=feasible,

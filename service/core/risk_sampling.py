@@ -3,7 +3,8 @@
 Waypoints lie on the ground (z = 0), so projecting them is one homography per camera. Each waypoint is sampled
 at ``lateral_samples`` points spread across the body, perpendicular to its heading, and keeps the largest
 risk: the paper's success criterion is that the *body* never touches a hazard, not its centre line.
-Points at or behind the camera, and points outside the image, sample zero: nothing is known there.
+A waypoint whose body reaches to or behind the camera's near plane, and points outside the image, sample zero:
+nothing is known there.
 """
 
 from __future__ import annotations
@@ -55,8 +56,10 @@ def sample_body_risk(
             if index != middle:
                 torch.add(center[row], along_normal[row], alpha=offset, out=homogeneous[row, :, index])
     u, v, w = homogeneous
-    behind = w <= NEAR_PLANE_M
-    w.clamp_min_(NEAR_PLANE_M)  # points behind the near plane are zeroed below; this keeps them finite
+    # A waypoint whose body reaches to or behind the near plane samples nothing: its nearest edge is the centre
+    # line's depth less half the body's width times the depth change along the normal.
+    behind = torch.add(center[2], along_normal[2].abs(), alpha=-offsets[-1]) <= NEAR_PLANE_M
+    w.clamp_min_(NEAR_PLANE_M)  # keeps the division finite for the waypoints zeroed below
     u.div_(w)
     v.div_(w)
     # grid_sample reads the (x, y) pairs through strides, so a coordinate-major view needs no interleaving copy.
@@ -66,5 +69,4 @@ def sample_body_risk(
     else:
         lanes = risk_maps, grid.view(batch, lateral_samples, points, 2)
     samples = F.grid_sample(*lanes, mode="bilinear", padding_mode="zeros", align_corners=True)
-    samples = samples.view(behind.shape).masked_fill_(behind, 0.0)
-    return samples.amax(dim=1)
+    return samples.view(w.shape).amax(dim=1).masked_fill_(behind, 0.0)

@@ -54,6 +54,9 @@ def test_steering_saturates_at_the_lean_limit_of_the_speed():
     assert rollouts.steer.max().item() == pytest.approx(limit)
     assert rollouts.lean.max().item() == pytest.approx(BIKE.max_lean)
     assert bool(rollouts.feasible.all())
+    # At walking pace the mechanical lock binds, however long the rider keeps turning the bars.
+    slow = _run([0.0, 0.0, 0.0, 2.0, 0.0], [0.0, 0.0], [BIKE.max_steer_rate, -BIKE.max_steer_rate], dt=0.1)
+    assert slow.steer[0, -1].tolist() == pytest.approx([BIKE.max_steer, -BIKE.max_steer])
 
 
 def test_lean_rate_and_lean_limits_reject_what_they_should():
