@@ -5,8 +5,12 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: install demo test lint bench
+.PHONY: install system-deps demo test lint bench
 install: $(VENV)/.installed
+
+# The Redis store's tests run a real redis-server (Debian's package).
+system-deps:
+	@command -v redis-server >/dev/null || { apt-get update -qq && apt-get install -y -qq redis-server >/dev/null; }
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +25,7 @@ demo: install
 lint: install
 	$(BIN)/ruff check service tests
 
-test: lint
+test: lint system-deps
 	$(BIN)/python -m pytest
 
 bench: install

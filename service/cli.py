@@ -1,4 +1,4 @@
-"""The ``aras`` command line: ``aras demo`` and ``aras bench planner``."""
+"""The ``aras`` command line: ``serve``, ``openapi``, ``demo`` and ``bench planner``."""
 
 from __future__ import annotations
 
@@ -11,6 +11,11 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aras", description="ARAS: rider assistance from a front camera.")
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("demo", help="run the core engine on a synthetic pothole scene and print the plans")
+    serve = commands.add_parser("serve", help="run the HTTP service (settings from ARAS_* environment variables)")
+    serve.add_argument("--host", help="overrides ARAS_HOST")
+    serve.add_argument("--port", type=int, help="overrides ARAS_PORT")
+    spec = commands.add_parser("openapi", help="write the service's OpenAPI document")
+    spec.add_argument("--out", default="openapi/openapi.json", help="path, or - for stdout")
     bench = commands.add_parser("bench", help="benchmarks that print figures")
     targets = bench.add_subparsers(dest="target", required=True)
     planner = targets.add_parser("planner", help="vectorized planner vs a per-rollout Python loop")
@@ -26,6 +31,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from service.demo import main as demo
 
         return demo()
+    if args.command == "serve":
+        from service.server import serve
+
+        return serve(host=args.host, port=args.port)
+    if args.command == "openapi":
+        from service.server import write_openapi
+
+        return write_openapi(args.out)
     from service.bench.planner import run_planner_benchmark
 
     report = run_planner_benchmark(device=args.device, repeats=max(1, args.repeats))

@@ -89,3 +89,17 @@ def _exit_scale(pothole: Pothole, center: np.ndarray, rays: np.ndarray) -> np.nd
     c = ox * ox + oy * oy - 1.0
     root = np.sqrt(np.maximum(b * b - 4 * a * c, 0.0))
     return (-b + root) / (2 * a)
+
+
+def road_frame(scene: RoadScene, seed: int = 0) -> np.ndarray:
+    """A plain BGR picture of a ray-cast scene: sky where no ray meets the road, noisy mid-grey asphalt, and
+    dark potholes (the look the classical-CV defaults expect; the simulator renders real-looking frames)."""
+    height, width = scene.depth.shape
+    rng = np.random.default_rng(seed)
+    rows = np.linspace(0.0, 1.0, height)[:, None, None]
+    sky = (np.array([235.0, 200.0, 150.0]) - 40.0 * rows) * np.ones((1, width, 1))
+    asphalt = np.array([118.0, 120.0, 122.0]) + rng.normal(0.0, 6.0, (height, width, 1))
+    frame = np.where((scene.depth > 0)[..., None], asphalt, sky)
+    for mask in scene.masks:
+        frame[mask] = (45.0, 45.0, 48.0)
+    return np.clip(frame, 0, 255).astype(np.uint8)

@@ -1,0 +1,190 @@
+"""POST /riskmap and GET /riskmap/{riskmap_id}.png."""
+
+from __future__ import annotations
+
+import base64
+import time
+from typing import Annotated, Literal
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, File, Form, Path, Request, UploadFile
+from fastapi.responses import Response
+from pydantic import FiniteFloat, TypeAdapter, ValidationError
+
+from service.api.deps import DeadlineDep, ServicesDep, check_form_fields, require_content_type
+from service.api.errors import COMMON_ERRORS, ApiError, error_responses
+from service.api.routes.reason import ImageFile, Lean, SceneId, Speed
+from service.api.schemas import BoundingBox, Hazard, HazardFactors, HazardIn, ReasonUsed, RiskmapResponse
+from service.backends.base import ReasonedHazard
+from service.core.camera import Intrinsics
+from service.imaging import decode_depth, decode_image, encode_png16, heat_overlay
+from service.serving.riskmap import RiskmapAnswer, build_riskmap
+
+router = APIRouter(tags=["riskmap"])
+
+FIELDS = frozenset({"image", "speed", "lean", "scene_id", "depth", "fx", "fy", "cx", "cy", "hazards", "mode"})
+MAX_HAZARDS = 32
+_HAZARDS = TypeAdapter(list[HazardIn])
+
+DepthFile = Annotated[
+    UploadFile | None,
+    File(
+        description="Metric depth of the frame: a single-channel 16-bit PNG of z-depth along the optical axis in "
+        "millimetres, 0 = missing. Needs fx, fy, cx, cy."
+    ),
+]
+Focal = Annotated[FiniteFloat | None, Form(gt=0.0, description="Intrinsics in pixels; all four or none.")]
+Principal = Annotated[FiniteFloat | None, Form(description="Intrinsics in pixels; all four or none.")]
+HazardsField = Annotated[
+    str | None,
+    Form(description="JSON list of hazards as /reason answers them ([{label, risk, reasoning}]): skips the reasoner."),
+]
+ModeField = Annotated[Literal["full", "no-vlm"], Form(description="no-vlm: the paper's ablation, α_vlm = 0.")]
+
+PNG_RESPONSE = {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}}
+
+
+def _parse_hazards(text: str | None) -> list[ReasonedHazard] | None:
+    if text is None:
+        return None
+    try:
+        hazards = _HAZARDS.validate_json(text, strict=True)
+    except ValidationError as error:
+        first = error.errors()[0]
+        location = ".".join(str(part) for part in first["loc"])
+        raise ApiError(
+            422, "invalid_hazards", f"hazards{'[' + location + ']' if location else ''}: {first['msg']}", "hazards"
+        ) from None
+    if len(hazards) > MAX_HAZARDS:
+        raise ApiError(422, "too_many_hazards", f"at most {MAX_HAZARDS} hazards", "hazards")
+    return [ReasonedHazard(h.label, h.risk, h.reasoning) for h in hazards]
+
+
+def _intrinsics(fx: float | None, fy: float | None, cx: float | None, cy: float | None) -> Intrinsics | None:
+    given = [value is not None for value in (fx, fy, cx, cy)]
+    if not any(given):
+        return None
+    if not all(given):
+        missing = [name for name, there in zip(("fx", "fy", "cx", "cy"), given) if not there]
+        raise ApiError(422, "missing_intrinsics", f"give all of fx, fy, cx, cy or none; missing {missing}", missing[0])
+    return Intrinsics(fx, fy, cx, cy)  # type: ignore[arg-type]
+
+
+def _response(answer: RiskmapAnswer, segmenter: str, started: float) -> RiskmapResponse:
+    outcome, summary = answer.outcome, answer.reason
+    height, width = outcome.cost.shape
+    factors = [
+        HazardFactors(
+            label=h.label,
+            vlm_score=h.vlm_score,
+            area_ratio=h.area_ratio,
+            area_score=h.area_score,
+            confidence_score=h.confidence_score,
+            depth_m=h.depth_m,
+            depth_status=status,
+            depth_score=h.depth_score,
+            total=h.total,
+            pixels=h.pixels,
+            bbox=None
+            if h.bbox is None
+            else BoundingBox(u_min=h.bbox[0], v_min=h.bbox[1], u_max=h.bbox[2], v_max=h.bbox[3]),
+        )
+        for h, status in zip(outcome.hazards, outcome.depth_status)
+    ]
+    return RiskmapResponse(
+        riskmap_id=answer.riskmap_id,
+        width=width,
+        height=height,
+        max_cost=outcome.max_cost,
+        png=base64.b64encode(encode_png16(outcome.cost, outcome.max_cost)).decode(),
+        mode=answer.mode,
+        segmenter=segmenter,
+        hazards=factors,
+        reason=ReasonUsed(
+            source=summary.source,
+            model=summary.model,
+            scene_key=summary.scene_key,
+            cached=summary.cached,
+            degraded=summary.degraded,
+            hazards=[Hazard(label=h.label, risk=h.risk, reasoning=h.reasoning) for h in summary.hazards],
+            unlocalized=outcome.unlocalized,
+        ),
+        latency_ms=(time.perf_counter() - started) * 1e3,
+    )
+
+
+@router.post(
+    "/riskmap",
+    operation_id="riskmap",
+    summary="The per-pixel risk map of a frame",
+    response_model=RiskmapResponse,
+    responses={200: PNG_RESPONSE, **error_responses(400, *COMMON_ERRORS)},
+    dependencies=[require_content_type("multipart/form-data")],
+)
+async def post_riskmap(
+    request: Request,
+    services: ServicesDep,
+    deadline: DeadlineDep,
+    image: ImageFile,
+    speed: Speed,
+    lean: Lean = 0.0,
+    scene_id: SceneId = None,
+    depth: DepthFile = None,
+    fx: Focal = None,
+    fy: Focal = None,
+    cx: Principal = None,
+    cy: Principal = None,
+    hazards: HazardsField = None,
+    mode: ModeField = "full",
+) -> RiskmapResponse | Response:
+    started = time.perf_counter()
+    await check_form_fields(request, FIELDS)
+    settings = services.settings
+    frame = decode_image(await image.read(), "image", settings.max_image_pixels)
+    intrinsics = _intrinsics(fx, fy, cx, cy)
+    depth_map = None
+    if depth is not None and settings.depth == "provided":
+        if intrinsics is None:
+            raise ApiError(422, "missing_intrinsics", "a depth image needs the intrinsics fx, fy, cx, cy", "fx")
+        depth_map = decode_depth(await depth.read(), "depth", settings.max_image_pixels)
+        if depth_map.shape != frame.shape[:2]:
+            raise ApiError(
+                400,
+                "bad_depth",
+                f"depth is {depth_map.shape[1]}x{depth_map.shape[0]} but the image is "
+                f"{frame.shape[1]}x{frame.shape[0]}",
+                "depth",
+            )
+    answer = await build_riskmap(
+        services, frame, speed, lean, scene_id, depth_map, intrinsics, _parse_hazards(hazards), mode, deadline
+    )
+    if "image/png" in request.headers.get("accept", ""):
+        png = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
+        headers = {"X-Riskmap-Id": answer.riskmap_id, "X-Max-Cost": repr(answer.outcome.max_cost)}
+        return Response(png, media_type="image/png", headers=headers)
+    return _response(answer, services.segmenter_name, started)
+
+
+@router.get(
+    "/riskmap/{riskmap_id}.png",
+    operation_id="riskmap_view",
+    summary="A colour heat view of a stored risk map over its frame, for people",
+    response_class=Response,
+    responses={200: PNG_RESPONSE, **error_responses(404)},
+)
+async def get_riskmap_view(
+    services: ServicesDep,
+    riskmap_id: Annotated[str, Path(min_length=1, max_length=64, description="From a /riskmap answer.")],
+) -> Response:
+    stored = await services.riskmaps.get(riskmap_id)
+    if stored is None:
+        raise ApiError(
+            404,
+            "riskmap_not_found",
+            f"risk map {riskmap_id!r} not found: it may have expired (risk maps "
+            f"live ARAS_RISKMAP_TTL_S = {services.settings.riskmap_ttl_s:g} s)",
+            "riskmap_id",
+        )
+    frame = cv2.imdecode(np.frombuffer(stored.frame_jpeg, np.uint8), cv2.IMREAD_COLOR)
+    return Response(heat_overlay(frame, stored.cost, stored.max_cost), media_type="image/png")

@@ -1,0 +1,226 @@
+"""Request and response models of the HTTP contract (DESIGN.md §4). Requests are strict: a JSON ``false`` is not
+the number 0, numbers must be finite, and unknown fields are refused so that typos never pass silently."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+
+from service.core.planner import PLANNER_BOUNDS
+
+MAX_OBSTACLES = 64
+
+
+class StrictModel(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+class ResponseModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---- shared -----------------------------------------------------------------------------------------------------
+
+
+class Intrinsics(StrictModel):
+    fx: FiniteFloat = Field(gt=0.0, description="Focal length in pixels.")
+    fy: FiniteFloat = Field(gt=0.0)
+    cx: FiniteFloat
+    cy: FiniteFloat
+
+
+class HazardIn(StrictModel):
+    """A hazard as a reasoner named it: what /reason answers, and what /riskmap accepts to skip the reasoner."""
+
+    label: str = Field(min_length=1, max_length=80)
+    risk: FiniteFloat = Field(ge=0.0, le=1.0, description="Contextual risk c_vlm in [0, 1].")
+    reasoning: str = Field("", max_length=4000)
+
+
+class Hazard(ResponseModel):
+    label: str
+    risk: float
+    reasoning: str
+
+
+# ---- /reason ----------------------------------------------------------------------------------------------------
+
+
+class ReasonResponse(ResponseModel):
+    scene_key: str
+    cached: bool
+    model: str
+    prompt_version: str
+    degraded: bool
+    degraded_reason: str | None
+    hazards: list[Hazard]
+    summary: str
+    latency_ms: float
+
+
+# ---- /riskmap ---------------------------------------------------------------------------------------------------
+
+
+class BoundingBox(ResponseModel):
+    u_min: int
+    v_min: int
+    u_max: int
+    v_max: int
+
+
+class HazardFactors(ResponseModel):
+    """One segmented hazard's cost: C = α_vlm·vlm_score + α_area·area_score + α_conf·confidence_score +
+    α_depth·depth_score, clipped to [0, max_cost]."""
+
+    label: str
+    vlm_score: float
+    area_ratio: float
+    area_score: float
+    confidence_score: float
+    depth_m: float | None = Field(description="Depth below the fitted road plane; null when unknown.")
+    depth_status: str
+    depth_score: float
+    total: float
+    pixels: int
+    bbox: BoundingBox | None
+
+
+class ReasonUsed(ResponseModel):
+    source: Literal["reasoner", "request", "none"]
+    """``reasoner``: asked (or cached); ``request``: the hazards field; ``none``: mode no-vlm, no reasoning."""
+    model: str | None
+    scene_key: str | None
+    cached: bool
+    degraded: bool
+    hazards: list[Hazard]
+    unlocalized: list[str]
+    """Labels the segmenter found no region for: they are not on the map."""
+
+
+class RiskmapResponse(ResponseModel):
+    riskmap_id: str
+    width: int
+    height: int
+    max_cost: float
+    png: str = Field(description="Base64 16-bit grayscale PNG; cost = value / 65535 · max_cost.")
+    mode: Literal["full", "no-vlm"]
+    segmenter: str
+    hazards: list[HazardFactors]
+    reason: ReasonUsed
+    latency_ms: float
+
+
+# ---- /plan ------------------------------------------------------------------------------------------------------
+
+
+class State(StrictModel):
+    x: FiniteFloat
+    y: FiniteFloat
+    yaw: FiniteFloat = Field(description="rad, counter-clockwise from world x")
+    v: FiniteFloat = Field(ge=0.0, description="m/s")
+    steer: FiniteFloat = Field(gt=-1.5707963, lt=1.5707963, description="rad, > 0 turns left")
+    lean: FiniteFloat | None = Field(None, description="measured lean, rad, > 0 leaning left")
+
+
+class Goal(StrictModel):
+    x: FiniteFloat
+    y: FiniteFloat
+
+
+class Obstacle(StrictModel):
+    x: FiniteFloat
+    y: FiniteFloat
+    radius: FiniteFloat = Field(gt=0.0)
+
+
+def _within(name: str):
+    bound = PLANNER_BOUNDS[name]
+    return Field(None, ge=bound.low, le=bound.high)
+
+
+class Weights(StrictModel):
+    goal: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
+    speed: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
+    risk: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
+    lean: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
+    obstacle: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
+
+
+class PlannerOverrides(StrictModel):
+    """Per-request planner settings, each within the bounds shown; absent fields keep the defaults."""
+
+    horizon_s: FiniteFloat | None = _within("horizon_s")
+    dt: FiniteFloat | None = _within("dt")
+    accel_samples: int | None = _within("accel_samples")
+    steer_rate_samples: int | None = _within("steer_rate_samples")
+    random_samples: int | None = _within("random_samples")
+    lateral_samples: int | None = _within("lateral_samples")
+    desired_speed: FiniteFloat | None = _within("desired_speed")
+    obstacle_influence_m: FiniteFloat | None = _within("obstacle_influence_m")
+    seed: int | None = _within("seed")
+    weights: Weights | None = None
+
+
+Row = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
+
+
+class PlanBody(StrictModel):
+    state: State
+    goal: Goal
+    intrinsics: Intrinsics
+    extrinsics: Annotated[list[Row], Field(min_length=4, max_length=4)] = Field(
+        description="T_cw, the 4×4 world→camera rigid transform, row-major."
+    )
+    riskmap_id: str | None = Field(None, min_length=1, max_length=64, description="Absent: the plain DWA baseline.")
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+    planner: PlannerOverrides | None = None
+
+
+class TrajectoryPoint(ResponseModel):
+    x: float
+    y: float
+    yaw: float
+    v: float
+    steer: float
+    lean: float
+
+
+class PlanCost(ResponseModel):
+    total: float
+    goal: float
+    speed: float
+    risk: float
+    lean: float
+    obstacle: float
+
+
+class PlanResponse(ResponseModel):
+    a: float = Field(description="Recommended acceleration, m/s².")
+    delta_dot: float = Field(description="Recommended steering rate, rad/s (> 0 steers left).")
+    cost: PlanCost
+    """Each critic's weighted contribution; they add up to total."""
+    terms: PlanCost
+    """Each critic's unweighted value (terms.total repeats cost.total)."""
+    trajectory: list[TrajectoryPoint]
+    feasible: bool
+    feasible_rollouts: int
+    rollouts: int
+    message: str
+    riskmap_id: str | None
+    latency_ms: float
+
+
+# ---- health -----------------------------------------------------------------------------------------------------
+
+
+class Live(ResponseModel):
+    status: Literal["ok"]
+
+
+class Ready(ResponseModel):
+    status: Literal["ready", "not-ready"]
+    workers: list[dict[str, object]]
+    alive: int
+    queue_depth: int
+    cache: str

@@ -1,0 +1,81 @@
+"""``create_app(settings)``: the FastAPI app, with a lifespan that starts and stops the worker pool and the cache."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service import __version__
+from service.api.errors import install_error_handlers
+from service.api.middleware import BodyLimitMiddleware, ObservabilityMiddleware
+from service.api.routes import health, plan, reason, riskmap
+from service.cache.riskmaps import RiskMapStore
+from service.cache.scene_cache import CacheSettings, SceneCache
+from service.cache.stores import MemoryStore, RedisStore, Store
+from service.engine import DeviceEngine, build_reasoner, build_segmenter
+from service.observability import new_metrics
+from service.pool import PoolSettings, WorkerPool
+from service.serving.context import Services
+from service.settings import Settings
+
+DESCRIPTION = """Rider assistance from a motorcycle's front camera: hazards with contextual risk (/reason), a
+per-pixel risk map (/riskmap), and the recommended throttle and steering (/plan). Every error answers
+`{"error": {"code", "message", "field"}}`. The embedded default reasoner and segmenter are classical computer
+vision, not a VLM."""
+
+
+def _store(settings: Settings) -> Store:
+    if settings.redis_url:
+        return RedisStore(settings.redis_url)
+    return MemoryStore(max_entries=settings.cache_max_entries)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = new_metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = _store(settings)
+        pool = WorkerPool(
+            settings.device_list(),
+            lambda device: DeviceEngine(device, settings).handlers(),
+            PoolSettings(
+                queue_size=settings.queue_size, max_batch=settings.max_batch, max_wait_s=settings.max_wait_ms / 1e3
+            ),
+            metrics,
+        )
+        await pool.start()
+        reasoner = build_reasoner(settings)
+        cache_settings = CacheSettings(
+            ttl_s=settings.cache_ttl_s,
+            hamming_k=settings.hamming_k,
+            speed_bucket_mps=settings.speed_bucket_mps,
+            lean_bucket_rad=settings.lean_bucket_rad,
+        )
+        app.state.services = Services(
+            settings=settings,
+            metrics=metrics,
+            pool=pool,
+            store=store,
+            scenes=SceneCache(store, cache_settings, metrics),
+            riskmaps=RiskMapStore(store, settings.riskmap_ttl_s, metrics),
+            reasoner_model=reasoner.model,
+            prompt_version=reasoner.prompt_version,
+            segmenter_name=build_segmenter(settings).name,
+        )
+        try:
+            yield
+        finally:
+            await pool.stop()
+            await store.close()
+
+    app = FastAPI(title="ARAS", version=__version__, description=DESCRIPTION, lifespan=lifespan)
+    install_error_handlers(app)
+    for module in (reason, riskmap, plan, health):
+        app.include_router(module.router)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(ObservabilityMiddleware, metrics=metrics)  # outermost: sees every answer, 413s included
+    return app

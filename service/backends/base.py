@@ -1,0 +1,55 @@
+"""The interfaces every backend implements. Backends run on a worker thread that owns them (one per device)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ReasonedHazard:
+    label: str
+    """A short noun phrase a segmenter can be prompted with: "pothole", "puddle", "gravel", "traffic cone"."""
+    risk: float
+    """Contextual risk c_vlm in [0, 1] for this rider in this state."""
+    reasoning: str
+
+
+@dataclass(frozen=True)
+class Reasoning:
+    hazards: list[ReasonedHazard]
+    summary: str
+    degraded: bool = False
+    """True when the reasoner could not do its job (model down, bad answer); hazards may then be empty."""
+    degraded_reason: str | None = None
+    details: dict[str, object] = field(default_factory=dict)
+
+
+class Reasoner(Protocol):
+    model: str
+    """Names the model; the embedded default's name says it is classical CV, not a VLM."""
+    prompt_version: str
+
+    def reason(self, frame: np.ndarray, speed: float, lean: float) -> Reasoning:
+        """``frame`` is an (H, W, 3) uint8 BGR image; speed in m/s, lean in rad (> 0 left)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Segment:
+    label: str
+    mask: np.ndarray
+    """(H, W) bool, aligned with the frame."""
+    confidence: float
+    """Detection confidence p_i in [0, 1]."""
+
+
+class Segmenter(Protocol):
+    name: str
+
+    def segment(self, frame: np.ndarray, labels: Sequence[str]) -> list[Segment]:
+        """Masks for the hazards named by ``labels`` (any number per label, possibly none)."""
+        ...

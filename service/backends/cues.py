@@ -1,0 +1,223 @@
+"""Classical computer-vision hazard cues, the one detector behind the heuristic reasoner and classical segmenter.
+
+This is not a learned model and not a VLM: fixed rules on brightness, colour and texture. The camera is assumed
+roughly level, so the road is taken to be the frame below ``ROAD_TOP`` (45 % of the height, just above a level
+camera's horizon at mid-height); surface hazards are looked for only there, traffic cones anywhere.
+
+The rules, on a Gaussian-blurred frame in Lab (lightness L and chroma, 0..255 scales) and HSV:
+
+* road level: the median of L along each row of the road band, which hazards narrower than half the frame do
+  not move;
+* pothole: grey (chroma < 25) and at least 25 L levels darker than the road level;
+* puddle: at least 25 levels brighter than the road level, grey or sky-blue (a reflection), and smooth (few
+  texture pixels); bright smooth regions that are elongated and steeper than 30° are taken for lane paint;
+* gravel: grey, near the road level, and dense texture: over 35 % of the pixels around have a Laplacian far
+  above the road's own noise, not counting strong edges (a pothole's rim, the horizon), which have one too;
+* traffic cone: saturated orange or red (HSV hue ≤ 22 or ≥ 170 on OpenCV's 0..179 scale, S ≥ 130, V ≥ 110).
+
+Frames wider than 640 px are analysed at 640 px wide, the scale the thresholds were set at, and the masks scaled
+back. Candidate pixels are cleaned by a morphological opening and closing and split into connected regions; regions
+under 0.05 % of the frame are noise. Surface regions touching the top of the road band continue above the
+assumed horizon (sky, buildings, vehicles), so they are dropped. Known blind spots: shadows and dark vehicles
+look like potholes, white paint across the lane and blue cars like puddles, red cars like cones.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from service.core.errors import InputError
+
+ROAD_TOP = 0.45
+"""Fraction of the frame height where the road region starts."""
+KINDS = ("pothole", "puddle", "gravel", "traffic cone")
+
+_CONTRAST = 25.0
+"""L levels a pothole must lie below, and a puddle above, the road level."""
+_FULL_CONTRAST = 80.0
+"""Contrast that gives a pothole or puddle full strength."""
+_MAX_GREY_CHROMA = 25.0
+"""Lab chroma of grey road materials: asphalt, water, stone (a traffic cone is around 100)."""
+_SKY_BLUE = -5.0
+"""Lab b (centred) below which a bright region's colour can be a reflection of the sky."""
+_GRAVEL_DENSITY = 0.35
+_SMOOTH_DENSITY = 0.10
+_PAINT_ASPECT = 3.0
+_PAINT_MIN_ANGLE = math.radians(30.0)
+_CONE_MIN_SATURATION = 130
+_CONE_MIN_VALUE = 110
+_MIN_AREA_RATIO = 0.0005
+_WORK_WIDTH = 640
+
+
+@dataclass(frozen=True)
+class Cue:
+    """One connected region that the rules name as a hazard."""
+
+    kind: str
+    """One of KINDS."""
+    mask: np.ndarray
+    """(H, W) bool, frame-sized."""
+    strength: float
+    """How clearly the region shows its kind, in [0, 1]: contrast, texture density or saturation."""
+    centroid: tuple[float, float]
+    """(u, v) in pixels."""
+    area_ratio: float
+    """Region pixels over frame pixels."""
+
+
+@dataclass(frozen=True)
+class _Scale:
+    """Filter sizes that follow the frame size, so a downscaled frame gives the same cues."""
+
+    blur_sigma: float
+    kernel: np.ndarray
+    texture_window: int
+    min_area: int
+
+    @classmethod
+    def of(cls, height: int, width: int) -> _Scale:
+        base = min(height, width)
+        side = _odd(max(3, round(base / 72)))
+        return cls(
+            blur_sigma=max(1.0, base / 180),
+            kernel=cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side)),
+            texture_window=_odd(max(5, round(base / 24))),
+            min_area=max(9, math.ceil(_MIN_AREA_RATIO * height * width)),
+        )
+
+
+def _odd(value: int) -> int:
+    return value if value % 2 else value + 1
+
+
+def find_cues(frame: np.ndarray) -> list[Cue]:
+    """Every hazard cue in an (H, W, 3) uint8 BGR frame, in KINDS order; deterministic and stateless."""
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
+        raise InputError("frame", f"must be a non-empty (H, W, 3) uint8 BGR image, got {frame.dtype} {frame.shape}")
+    height, width = frame.shape[:2]
+    work = frame
+    if width > _WORK_WIDTH:
+        size = (_WORK_WIDTH, max(1, round(height * _WORK_WIDTH / width)))
+        work = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+    scale = _Scale.of(*work.shape[:2])
+    blurred = cv2.GaussianBlur(work, (0, 0), scale.blur_sigma)
+    top = int(ROAD_TOP * work.shape[0])
+    findings = _surface_findings(work[top:], blurred[top:], scale)
+    findings = [(kind, np.pad(band, ((top, 0), (0, 0))), strength) for kind, band, strength in findings]
+    findings += _cone_findings(cv2.cvtColor(blurred, cv2.COLOR_BGR2HSV), scale)
+    return [_cue(kind, _resize_mask(mask, height, width), strength) for kind, mask, strength in findings]
+
+
+_Finding = tuple[str, np.ndarray, float]
+"""Kind, region mask and strength, in the coordinates of the image analysed."""
+
+
+def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale) -> list[_Finding]:
+    """Potholes, puddles and gravel in the road band (``raw`` and ``blurred`` are the frame's rows below ROAD_TOP)."""
+    lab = cv2.cvtColor(blurred, cv2.COLOR_BGR2Lab)
+    lightness = lab[..., 0]
+    a, b = (lab[..., channel].astype(np.float32) - 128.0 for channel in (1, 2))
+    grey = np.hypot(a, b) < _MAX_GREY_CHROMA
+    contrast = lightness.astype(np.float32) - _road_level(lightness)
+    density = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
+    findings: list[_Finding] = [
+        ("pothole", region, _contrast_strength(contrast, region))
+        for region in _regions((contrast < -_CONTRAST) & grey, scale, drop_top=True)
+    ]
+    bright = (contrast > _CONTRAST) & (grey | (b < _SKY_BLUE))
+    findings += [
+        ("puddle", region, _contrast_strength(contrast, region))
+        for region in _regions(bright, scale, drop_top=True)
+        if float(density[region].mean()) <= _SMOOTH_DENSITY and not _looks_like_paint(region)
+    ]
+    rough = (density > _GRAVEL_DENSITY) & grey & (np.abs(contrast) < 2 * _CONTRAST)
+    findings += [("gravel", region, float(density[region].mean())) for region in _regions(rough, scale, drop_top=True)]
+    return findings
+
+
+def _cone_findings(hsv: np.ndarray, scale: _Scale) -> list[_Finding]:
+    hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    orange = ((hue <= 22) | (hue >= 170)) & (saturation >= _CONE_MIN_SATURATION) & (value >= _CONE_MIN_VALUE)
+    return [
+        ("traffic cone", region, float(saturation[region].mean()) / 255.0)
+        for region in _regions(orange, scale, drop_top=False)
+    ]
+
+
+def _road_level(lightness: np.ndarray) -> np.ndarray:
+    """The road's lightness in each row: the row's median, which a hazard narrower than half the frame cannot move.
+
+    Rows, not a 2-D window, so that perspective (haze and sheen rising towards the horizon) is followed and the
+    sky above the horizon cannot leak into the level of the road below it.
+    """
+    return np.median(lightness, axis=1, keepdims=True).astype(np.float32)
+
+
+def _texture_density(lightness: np.ndarray, window: int) -> np.ndarray:
+    """Fraction of pixels in each window that are fine texture.
+
+    Texture is a Laplacian far above the road's typical (noise) response, away from strong edges: a pothole's
+    rim or the horizon also has a high Laplacian, but along a line, and a coarse gradient that texture lacks.
+    """
+    fine = cv2.GaussianBlur(lightness, (3, 3), 0).astype(np.float32)
+    response = np.abs(cv2.Laplacian(fine, cv2.CV_32F))
+    busy = response > max(4.0 * float(np.median(response)), 8.0)
+    sigma = window / 2
+    coarse = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), sigma)
+    # Sobel's 3x3 kernel is 8x the derivative; a step of _CONTRAST levels peaks at _CONTRAST / (σ√(2π)).
+    gradient = np.hypot(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1)) / 8.0
+    edge = gradient > _CONTRAST / (sigma * math.sqrt(2 * math.pi))
+    return cv2.blur((busy & ~edge).astype(np.float32), (window, window))
+
+
+def _regions(candidates: np.ndarray, scale: _Scale, drop_top: bool) -> list[np.ndarray]:
+    """Connected regions of the cleaned candidate mask that are large enough (and, if asked, clear of row 0)."""
+    cleaned = cv2.morphologyEx(candidates.astype(np.uint8), cv2.MORPH_OPEN, scale.kernel)
+    cleaned = cv2.morphologyEx(cleaned, cv2.MORPH_CLOSE, scale.kernel)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(cleaned, connectivity=8)
+    return [
+        labels == index
+        for index in range(1, count)
+        if stats[index, cv2.CC_STAT_AREA] >= scale.min_area and not (drop_top and stats[index, cv2.CC_STAT_TOP] == 0)
+    ]
+
+
+def _contrast_strength(contrast: np.ndarray, region: np.ndarray) -> float:
+    return min(1.0, float(np.abs(contrast[region]).mean()) / _FULL_CONTRAST)
+
+
+def _looks_like_paint(region: np.ndarray) -> bool:
+    """Lane paint: elongated (axis ratio ≥ 3) along a line steeper than 30°, as lanes run towards the horizon.
+
+    Puddles seen in perspective are flat and wide, so they pass.
+    """
+    moments = cv2.moments(region.astype(np.uint8), binaryImage=True)
+    mean = (moments["mu20"] + moments["mu02"]) / 2
+    spread = math.hypot((moments["mu20"] - moments["mu02"]) / 2, moments["mu11"])
+    minor = mean - spread
+    if minor > 0 and math.sqrt((mean + spread) / minor) < _PAINT_ASPECT:
+        return False
+    angle = 0.5 * math.atan2(2 * moments["mu11"], moments["mu20"] - moments["mu02"])  # major axis vs the u axis
+    return abs(angle) > _PAINT_MIN_ANGLE
+
+
+def _resize_mask(mask: np.ndarray, height: int, width: int) -> np.ndarray:
+    if mask.shape == (height, width):
+        return mask
+    return cv2.resize(mask.view(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
+
+
+def _cue(kind: str, mask: np.ndarray, strength: float) -> Cue:
+    moments = cv2.moments(mask.view(np.uint8), binaryImage=True)
+    return Cue(
+        kind=kind,
+        mask=mask,
+        strength=float(np.clip(strength, 0.0, 1.0)),
+        centroid=(moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]),
+        area_ratio=moments["m00"] / mask.size,
+    )

@@ -1,0 +1,113 @@
+"""The embedded default reasoner: classical computer-vision cues and fixed risk rules, offline and deterministic.
+
+It stands in for the VLM stage when no model is configured and is not a VLM: it neither reads the scene nor
+reasons about it, it scores what ``find_cues`` finds with the rules below (all risks clipped to [0, 1]).
+
+* pothole: 0.30 + 0.40·strength, plus 0.30·min(speed / 20 m/s, 1): a hole hits harder the faster it is met;
+* puddle: 0.20 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): water costs grip, most when leaned over;
+* gravel: 0.25 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): as for water;
+* traffic cone: 0.30 + 0.30·strength, plus 0.20·min(speed / 20 m/s, 1): an obstacle to steer round;
+* a traffic cone marks roadwork, so it adds 0.15 to every surface hazard found with it.
+
+``strength`` is the strongest cue of the kind, in [0, 1].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.backends.base import ReasonedHazard, Reasoning
+from service.backends.cues import KINDS, Cue, find_cues
+from service.core.errors import require_finite
+
+_NOT_A_VLM = "Classical computer-vision rule, not a VLM."
+_FULL_SPEED = 20.0
+"""m/s (72 km/h) at which the speed term saturates."""
+_FULL_LEAN = math.radians(45.0)
+"""Lean at which the traction term saturates; about the most a road tyre gives."""
+_ROADWORK_BONUS = 0.15
+
+
+@dataclass(frozen=True)
+class _Rule:
+    base: float
+    per_strength: float
+    state_weight: float
+    state: Callable[[float, float], tuple[float, str]]
+    """(speed, lean) -> (saturating factor in [0, 1], how it was computed)."""
+    surface: bool
+    """Whether roadwork (a cone) makes it worse."""
+
+
+def _speed_factor(speed: float, lean: float) -> tuple[float, str]:
+    factor = min(max(speed, 0.0) / _FULL_SPEED, 1.0)
+    return factor, f"min({max(speed, 0.0):.1f} m/s / {_FULL_SPEED:.0f} m/s, 1) = {factor:.2f}"
+
+
+def _lean_factor(speed: float, lean: float) -> tuple[float, str]:
+    factor = min(abs(lean) / _FULL_LEAN, 1.0)
+    return factor, f"min({math.degrees(abs(lean)):.0f}° lean / {math.degrees(_FULL_LEAN):.0f}°, 1) = {factor:.2f}"
+
+
+_RULES = {
+    "pothole": _Rule(0.30, 0.40, 0.30, _speed_factor, surface=True),
+    "puddle": _Rule(0.20, 0.40, 0.40, _lean_factor, surface=True),
+    "gravel": _Rule(0.25, 0.40, 0.40, _lean_factor, surface=True),
+    "traffic cone": _Rule(0.30, 0.30, 0.20, _speed_factor, surface=False),
+}
+
+
+class HeuristicReasoner:
+    """Reasoner protocol on classical computer vision (``find_cues`` + fixed rules): not a VLM, and stateless."""
+
+    model = "heuristic-cv"
+    prompt_version = "rules-v1"
+
+    def reason(self, frame: np.ndarray, speed: float, lean: float) -> Reasoning:
+        speed = require_finite("speed", speed)
+        lean = require_finite("lean", lean)
+        cues = find_cues(frame)
+        by_kind = {kind: [cue for cue in cues if cue.kind == kind] for kind in KINDS}
+        roadwork = bool(by_kind["traffic cone"])
+        hazards = [_assess(kind, found, speed, lean, roadwork) for kind, found in by_kind.items() if found]
+        details: dict[str, object] = {
+            "cues": [
+                {"kind": cue.kind, "strength": cue.strength, "area_ratio": cue.area_ratio, "centroid": cue.centroid}
+                for cue in cues
+            ]
+        }
+        return Reasoning(hazards=hazards, summary=_summary(by_kind), details=details)
+
+
+def _assess(kind: str, cues: list[Cue], speed: float, lean: float, roadwork: bool) -> ReasonedHazard:
+    rule = _RULES[kind]
+    strength = max(cue.strength for cue in cues)
+    factor, factor_text = rule.state(speed, lean)
+    bonus = _ROADWORK_BONUS if roadwork and rule.surface else 0.0
+    raw = rule.base + rule.per_strength * strength + rule.state_weight * factor + bonus
+    risk = min(max(raw, 0.0), 1.0)
+    area = sum(cue.area_ratio for cue in cues)
+    text = (
+        f"{kind} ×{len(cues)} ({area:.1%} of the frame, strongest cue {strength:.2f}): "
+        f"{rule.base:.2f} + {rule.per_strength:.2f}·{strength:.2f} + {rule.state_weight:.2f}·({factor_text})"
+    )
+    if bonus:
+        text += f" + {bonus:.2f} for roadwork (a traffic cone is in view)"
+    text += f" = {raw:.2f}" + (f", clipped to {risk:.2f}" if risk != raw else "") + f". {_NOT_A_VLM}"
+    return ReasonedHazard(label=kind, risk=risk, reasoning=text)
+
+
+def _count(kind: str, number: int) -> str:
+    noun = "gravel patch" if kind == "gravel" else kind
+    return f"{number} {noun}" if number == 1 else f"{number} {noun}{'es' if noun.endswith('ch') else 's'}"
+
+
+def _summary(by_kind: dict[str, list[Cue]]) -> str:
+    counts = [_count(kind, len(found)) for kind, found in by_kind.items() if found]
+    if not counts:
+        return "Classical computer vision (heuristic-cv, not a VLM) found no hazards: the road looks clear."
+    return f"Classical computer vision (heuristic-cv, not a VLM) found {', '.join(counts)}."

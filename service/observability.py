@@ -1,0 +1,58 @@
+"""Prometheus metrics, one registry per app (so test apps never collide), shared by the pool and the cache."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+@dataclass(frozen=True)
+class Metrics:
+    registry: CollectorRegistry
+    requests: Counter
+    """labels: route, method, status"""
+    request_seconds: Histogram
+    """labels: route, method, status"""
+    queue_depth: Gauge
+    """labels: worker"""
+    batch_size: Histogram
+    """labels: kind"""
+    inference_seconds: Histogram
+    """labels: backend (e.g. planner, reasoner:heuristic-cv, segmenter:classical-cv)"""
+    cache_events: Counter
+    """labels: cache (scene | riskmap), result (hit | miss)"""
+    worker_restarts: Counter
+    """labels: worker"""
+    workers_alive: Gauge
+
+
+def new_metrics() -> Metrics:
+    registry = CollectorRegistry()
+    return Metrics(
+        registry=registry,
+        requests=Counter("aras_requests", "HTTP requests", ["route", "method", "status"], registry=registry),
+        request_seconds=Histogram(
+            "aras_request_seconds",
+            "HTTP request latency",
+            ["route", "method", "status"],
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        ),
+        queue_depth=Gauge("aras_queue_depth", "Jobs waiting per worker", ["worker"], registry=registry),
+        batch_size=Histogram(
+            "aras_batch_size", "Jobs per batch", ["kind"], buckets=(1, 2, 4, 8, 16, 32, 64), registry=registry
+        ),
+        inference_seconds=Histogram(
+            "aras_inference_seconds",
+            "Backend time per batch",
+            ["backend"],
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        ),
+        cache_events=Counter("aras_cache", "Cache lookups", ["cache", "result"], registry=registry),
+        worker_restarts=Counter("aras_worker_restarts", "Workers restarted after dying", ["worker"], registry=registry),
+        workers_alive=Gauge("aras_workers_alive", "Workers alive and loaded", registry=registry),
+    )

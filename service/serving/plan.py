@@ -1,0 +1,43 @@
+"""/plan: the request turned into the core's PlanRequest, its risk map fetched by id, planned in a batch."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+
+import torch
+
+from service.core.camera import Extrinsics, Intrinsics
+from service.core.planner import BikeState, Obstacle, PlannerConfig, PlanRequest, PlanResult
+from service.serving.context import Deadline, Services
+
+
+class RiskMapNotFoundError(LookupError):
+    pass
+
+
+def planner_config(overrides: dict[str, object], weights: dict[str, float]) -> PlannerConfig:
+    """The defaults with a request's overrides applied; the core checks the bounds and names the field."""
+    base = PlannerConfig()
+    return replace(base, **overrides, weights=replace(base.weights, **weights))
+
+
+async def plan(
+    services: Services,
+    state: BikeState,
+    goal: tuple[float, float],
+    intrinsics: Intrinsics,
+    extrinsics: Extrinsics,
+    riskmap_id: str | None,
+    obstacles: Sequence[Obstacle],
+    config: PlannerConfig,
+    deadline: Deadline,
+) -> PlanResult:
+    risk_map = None
+    if riskmap_id is not None:
+        stored = await services.riskmaps.get(riskmap_id)
+        if stored is None:
+            raise RiskMapNotFoundError(riskmap_id)
+        risk_map = torch.from_numpy(stored.cost)
+    request = PlanRequest(state, goal[0], goal[1], intrinsics, extrinsics, risk_map, tuple(obstacles), config)
+    return await services.pool.submit("plan", request, deadline.remaining())

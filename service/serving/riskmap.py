@@ -1,0 +1,100 @@
+"""/riskmap: hazards (asked, cached, or given) → segments → depth → the fused cost map, stored by id for /plan."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+
+from service.backends.base import ReasonedHazard
+from service.cache.riskmaps import StoredRiskMap
+from service.core.camera import Intrinsics
+from service.core.fusion import FusionWeights
+from service.engine import LabelledRisk, RiskmapJob, RiskmapOutcome
+from service.imaging import encode_jpeg
+from service.serving.context import Deadline, Services
+from service.serving.reason import reason
+
+Mode = Literal["full", "no-vlm"]
+
+DEFAULT_VOCABULARY = ("pothole", "puddle", "gravel", "traffic cone")
+"""What is segmented without semantic reasoning (mode no-vlm): the surface hazards the system knows."""
+
+
+@dataclass(frozen=True)
+class ReasonSummary:
+    source: Literal["reasoner", "request", "none"]
+    model: str | None
+    scene_key: str | None
+    cached: bool
+    degraded: bool
+    hazards: list[ReasonedHazard]
+
+
+@dataclass(frozen=True)
+class RiskmapAnswer:
+    riskmap_id: str
+    outcome: RiskmapOutcome
+    reason: ReasonSummary
+    mode: Mode
+
+
+async def _hazards_to_map(
+    services: Services,
+    frame: np.ndarray,
+    speed: float,
+    lean: float,
+    scene_id: str | None,
+    given: Sequence[ReasonedHazard] | None,
+    mode: Mode,
+    deadline: Deadline,
+) -> ReasonSummary:
+    if given is not None:
+        return ReasonSummary("request", None, None, False, False, list(given))
+    if mode == "no-vlm":
+        hazards = [ReasonedHazard(label, 0.0, "no reasoning (mode no-vlm)") for label in DEFAULT_VOCABULARY]
+        return ReasonSummary("none", None, None, False, False, hazards)
+    outcome = await reason(services, frame, speed, lean, scene_id, deadline)
+    return ReasonSummary(
+        "reasoner",
+        services.reasoner_model,
+        outcome.scene_key,
+        outcome.cached,
+        outcome.reasoning.degraded,
+        outcome.reasoning.hazards,
+    )
+
+
+async def build_riskmap(
+    services: Services,
+    frame: np.ndarray,
+    speed: float,
+    lean: float,
+    scene_id: str | None,
+    depth: np.ndarray | None,
+    intrinsics: Intrinsics | None,
+    given: Sequence[ReasonedHazard] | None,
+    mode: Mode,
+    deadline: Deadline,
+) -> RiskmapAnswer:
+    summary = await _hazards_to_map(services, frame, speed, lean, scene_id, given, mode, deadline)
+    # A degraded reasoner carries on without the contextual term, exactly like the w/o-VLM ablation.
+    weights = FusionWeights().without_vlm() if mode == "no-vlm" or summary.degraded else FusionWeights()
+    job = RiskmapJob(
+        frame=frame,
+        hazards=[LabelledRisk(h.label, h.risk) for h in summary.hazards],
+        weights=weights,
+        depth=depth,
+        intrinsics=intrinsics,
+    )
+    outcome: RiskmapOutcome = await services.pool.submit("riskmap", job, deadline.remaining())
+    meta = {
+        "hazards": [asdict(h) for h in outcome.hazards],
+        "depth_status": outcome.depth_status,
+        "mode": mode,
+    }
+    stored = StoredRiskMap(cost=outcome.cost, max_cost=outcome.max_cost, frame_jpeg=encode_jpeg(frame), meta=meta)
+    riskmap_id = await services.riskmaps.put(stored)
+    return RiskmapAnswer(riskmap_id, outcome, summary, mode)
