@@ -1,4 +1,4 @@
-"""The ``aras`` command line: ``serve``, ``openapi``, ``demo`` and ``bench planner``."""
+"""The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``bench planner`` and ``bench http``."""
 
 from __future__ import annotations
 
@@ -22,6 +22,9 @@ def _parser() -> argparse.ArgumentParser:
     planner.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
     planner.add_argument("--repeats", type=int, default=30, help="timed runs per case (default: 30)")
     planner.add_argument("--json", action="store_true", help="print one JSON object")
+    http = targets.add_parser("http", help="latency over HTTP at concurrency 1 (starts aras serve unless --url)")
+    http.add_argument("--url", help="a running service to measure instead")
+    http.add_argument("--requests", type=int, default=300, help="timed requests per endpoint (default: 300)")
     return parser
 
 
@@ -39,6 +42,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         from service.server import write_openapi
 
         return write_openapi(args.out)
+    if args.target == "http":
+        from service.bench.http import run_http_benchmark
+
+        print(json.dumps(run_http_benchmark(url=args.url, requests=max(1, args.requests))))
+        return 0
     from service.bench.planner import run_planner_benchmark
 
     report = run_planner_benchmark(device=args.device, repeats=max(1, args.repeats))

@@ -1,70 +1,132 @@
-"""``aras demo``: the core engine end to end on a synthetic road, for the paper's three planning set-ups.
+"""``aras demo``: start the service, exercise /reason, /riskmap and /plan on a sample frame, print what came back.
 
-A ray-cast road with one 8 cm pothole in the lane: its depth is measured from the depth image with the RANSAC
-road plane, fused into a risk map, and planned against as plain DWA, without the VLM term, and in full.
-No reasoner runs here: the contextual risk is the scenario's own stated value, not a VLM's answer.
+The frame is a ray-cast road with one 8 cm pothole 11 m ahead in the lane, sent with its metric depth, while the
+bike rides at 18 km/h. The embedded defaults answer: heuristic-cv and classical-cv are classical computer
+vision, not a VLM. The three planning set-ups of the paper are compared: the full risk map, the map without the
+contextual term (mode no-vlm), and plain DWA (no map). The colour heat view is written next to the output.
 """
 
 from __future__ import annotations
 
 import json
+import math
+from pathlib import Path
+from typing import Any
 
-import torch
+import cv2
+import httpx
 
-from service.core.fusion import FusionWeights, Hazard, fuse_risk_map
-from service.core.planner import BikeState, Planner, PlanRequest
-from service.core.road_plane import estimate_hazard_depths
+from service.app import create_app
+from service.core.dynamics import BikeParams
+from service.imaging import encode_depth_png
 from service.runtime import tune_allocator
-from service.synthetic import Pothole, road_scene
+from service.server import serving_in_thread
+from service.settings import Settings
+from service.synthetic import Pothole, road_frame, road_scene
 
-SCENARIO_CONTEXTUAL_RISK = 0.8
-POTHOLE = Pothole(x=22.0, y=0.0, semi_x=0.9, semi_y=0.6, depth=0.08)
+POTHOLE = Pothole(x=11.0, y=0.0, semi_x=0.8, semi_y=0.6, depth=0.08)
+SPEED = 5.0
+OUTPUT = Path("demo-output")
 
 
-def run_demo() -> dict[str, object]:
-    tune_allocator()
-    scene = road_scene([POTHOLE], noise_m=0.003)
-    (estimate,) = estimate_hazard_depths(scene.depth, scene.masks, scene.intrinsics)
-    hazard = Hazard("pothole", scene.masks[0], SCENARIO_CONTEXTUAL_RISK, confidence=0.9, depth_m=estimate.depth_m)
-    height, width = scene.depth.shape
-    maps = {
-        "dwa": None,
-        "no-vlm": fuse_risk_map([hazard], height, width, FusionWeights().without_vlm()),
-        "full": fuse_risk_map([hazard], height, width),
-    }
-    planner = Planner()
-    state = BikeState(x=0.0, y=0.0, yaw=0.0, v=10.0, steer=0.0)
-    setups = {}
-    for name, risk_map in maps.items():
-        request = PlanRequest(
-            state, 60.0, 0.0, scene.intrinsics, scene.extrinsics, None if risk_map is None else risk_map.cost
-        )
-        result = planner.plan(request)
-        end = result.trajectory[-1]
-        setups[name] = {
-            "a": round(result.accel, 3),
-            "delta_dot": round(result.steer_rate, 4),
-            "risk_along_path": round(result.terms["risk"], 4),
-            "closest_to_pothole_m": round(_closest(result.trajectory), 3),
-            "end": {"x": round(end.x, 2), "y": round(end.y, 2)},
-            "feasible_rollouts": result.feasible_rollouts,
-            "max_cost": None if risk_map is None else round(float(risk_map.cost.max()), 3),
-        }
+def _touches(trajectory: list[dict[str, float]]) -> bool:
+    """Whether the body (half the bike's width either side of the path) overlaps the pothole's ellipse."""
+    half = BikeParams().width / 2
+    return any(
+        ((p["x"] - POTHOLE.x) / (POTHOLE.semi_x + half)) ** 2 + ((p["y"] - POTHOLE.y) / (POTHOLE.semi_y + half)) ** 2
+        <= 1.0
+        for p in trajectory
+    )
+
+
+def _plan_summary(answer: dict[str, Any]) -> dict[str, Any]:
+    closest = min(math.hypot(p["x"] - POTHOLE.x, p["y"] - POTHOLE.y) for p in answer["trajectory"])
     return {
-        "scene": {"pothole": POTHOLE.__dict__, "frame": [width, height]},
-        "measured_depth_m": estimate.depth_m,
-        "depth_status": estimate.status,
-        "contextual_risk": {"value": SCENARIO_CONTEXTUAL_RISK, "source": "scenario (no reasoner in this demo)"},
-        "plans": setups,
-        "torch": torch.__version__,
+        "a": round(answer["a"], 3),
+        "delta_dot": round(answer["delta_dot"], 4),
+        "risk_term": round(answer["terms"]["risk"], 4),
+        "closest_to_pothole_centre_m": round(closest, 2),
+        "body_touches_pothole": _touches(answer["trajectory"]),
+        "feasible_rollouts": answer["feasible_rollouts"],
+        "latency_ms": round(answer["latency_ms"], 2),
     }
 
 
-def _closest(trajectory: list) -> float:
-    """Closest approach of the body's centre line to the pothole's centre, metres."""
-    return min(((p.x - POTHOLE.x) ** 2 + (p.y - POTHOLE.y) ** 2) ** 0.5 for p in trajectory)
+def run_demo() -> dict[str, Any]:
+    scene = road_scene([POTHOLE], noise_m=0.003)
+    jpeg = cv2.imencode(".jpg", road_frame(scene))[1].tobytes()
+    intrinsics = {
+        "fx": scene.intrinsics.fx,
+        "fy": scene.intrinsics.fy,
+        "cx": scene.intrinsics.cx,
+        "cy": scene.intrinsics.cy,
+    }
+    form = {"speed": str(SPEED), "lean": "0", **{key: repr(value) for key, value in intrinsics.items()}}
+
+    def files() -> dict[str, tuple[str, bytes, str]]:
+        return {
+            "image": ("frame.jpg", jpeg, "image/jpeg"),
+            "depth": ("depth.png", encode_depth_png(scene.depth), "image/png"),
+        }
+
+    with serving_in_thread(create_app(Settings())) as url, httpx.Client(base_url=url, timeout=60.0) as client:
+        reason_form = {"speed": form["speed"], "lean": form["lean"]}
+        first = client.post("/reason", files={"image": files()["image"]}, data=reason_form).json()
+        second = client.post("/reason", files={"image": files()["image"]}, data=reason_form).json()
+        full = client.post("/riskmap", files=files(), data=form).json()
+        ablated = client.post("/riskmap", files=files(), data={**form, "mode": "no-vlm"}).json()
+        OUTPUT.mkdir(exist_ok=True)
+        view = OUTPUT / "riskmap.png"
+        view.write_bytes(client.get(f"/riskmap/{full['riskmap_id']}.png").content)
+        plan_body = {
+            "state": {"x": 0.0, "y": 0.0, "yaw": 0.0, "v": SPEED, "steer": 0.0},
+            "goal": {"x": 60.0, "y": 0.0},
+            "intrinsics": intrinsics,
+            "extrinsics": scene.extrinsics.matrix.tolist(),
+            "planner": {"desired_speed": 6.0},
+        }
+        plans = {
+            "full": client.post("/plan", json={**plan_body, "riskmap_id": full["riskmap_id"]}).json(),
+            "no-vlm": client.post("/plan", json={**plan_body, "riskmap_id": ablated["riskmap_id"]}).json(),
+            "dwa": client.post("/plan", json=plan_body).json(),
+        }
+        ready = client.get("/readyz").json()
+    return {
+        "service": {"url": url, "workers": ready["alive"], "reasoner": first["model"]},
+        "scene": {"pothole": POTHOLE.__dict__, "speed_mps": SPEED},
+        "reason": {
+            "hazards": first["hazards"],
+            "cached_first_then_second": [first["cached"], second["cached"]],
+            "latency_ms": [round(first["latency_ms"], 2), round(second["latency_ms"], 2)],
+        },
+        "riskmap": {
+            "riskmap_id": full["riskmap_id"],
+            "size": [full["width"], full["height"]],
+            "hazards": [
+                {
+                    key: h[key]
+                    for key in (
+                        "label",
+                        "vlm_score",
+                        "area_score",
+                        "confidence_score",
+                        "depth_m",
+                        "depth_status",
+                        "total",
+                        "bbox",
+                    )
+                }
+                for h in full["hazards"]
+            ],
+            "no_vlm_totals": [h["total"] for h in ablated["hazards"]],
+            "heat_view": str(view),
+            "latency_ms": round(full["latency_ms"], 2),
+        },
+        "plans": {name: _plan_summary(answer) for name, answer in plans.items()},
+    }
 
 
 def main() -> int:
+    tune_allocator()
     print(json.dumps(run_demo(), indent=2))
     return 0

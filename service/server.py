@@ -1,10 +1,18 @@
-"""Running the app: ``aras serve`` under uvicorn, and ``aras openapi`` to regenerate the checked-in spec."""
+"""Running the app: ``aras serve`` under uvicorn, in a background thread (demo, tests), and ``aras openapi`` to
+regenerate the checked-in spec."""
 
 from __future__ import annotations
 
 import json
+import socket
 import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+
+from fastapi import FastAPI
 
 from service.app import create_app
 from service.logs import configure_logging
@@ -43,3 +51,41 @@ def write_openapi(out: str) -> int:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(text, encoding="utf-8")
     return 0
+
+
+class _ThreadServer:
+    """uvicorn in a background thread of this process, for the demo and the tests."""
+
+    def __init__(self, app: FastAPI, host: str, port: int) -> None:
+        import uvicorn
+
+        class Server(uvicorn.Server):
+            def install_signal_handlers(self) -> None:  # the process keeps its own signal handling
+                pass
+
+        self.server = Server(uvicorn.Config(app, host=host, port=port, log_config=None, access_log=False))
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
+
+
+@contextmanager
+def serving_in_thread(app: FastAPI, host: str = "127.0.0.1", port: int = 0, timeout_s: float = 60.0) -> Iterator[str]:
+    """Serve ``app`` until the block ends; yields its base URL once the workers are loaded. ``port=0``: a free one."""
+    port = port or free_port(host)
+    running = _ThreadServer(app, host, port)
+    running.thread.start()
+    deadline = time.monotonic() + timeout_s
+    while not running.server.started:
+        if not running.thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError(f"the service did not start on {host}:{port}")
+        running.thread.join(0.05)
+    try:
+        yield f"http://{host}:{port}"
+    finally:
+        running.server.should_exit = True
+        running.thread.join(timeout=10)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]

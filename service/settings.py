@@ -19,8 +19,9 @@ class Settings(BaseSettings):
     queue_size: int = Field(64, ge=1, le=100_000)
     """Jobs waiting per worker before requests are refused with 429."""
     max_batch: int = Field(32, ge=1, le=1024)
-    max_wait_ms: float = Field(2.0, ge=0.0, le=1000.0)
-    """How long a /plan batch stays open for more requests."""
+    max_wait_ms: float = Field(0.0, ge=0.0, le=1000.0)
+    """How long a /plan batch stays open for more requests. 0: a batch is what queued while the worker was busy,
+    which batches under load and adds no latency when idle; raise it to trade latency for larger batches."""
     request_timeout_s: float = Field(10.0, gt=0.0, le=600.0)
     """Per-request deadline inside the service; past it the answer is 504."""
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)

@@ -15,12 +15,17 @@ def test_bench_planner_prints_the_documented_json(capsys):
     assert report["fusion"]["hazards"] == 8 and report["device"] == "cpu"
 
 
-def test_demo_avoids_the_pothole_only_with_a_risk_map(capsys):
+def test_demo_exercises_the_three_endpoints_and_only_the_risk_maps_avoid_the_pothole(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     assert main(["demo"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert abs(report["measured_depth_m"] - 0.08) < 0.02
-    assert report["contextual_risk"]["source"].startswith("scenario")
+    assert report["service"]["reasoner"] == "heuristic-cv"
+    assert report["reason"]["cached_first_then_second"] == [False, True]
+    assert [h["label"] for h in report["reason"]["hazards"]] == ["pothole"]
+    (pothole,) = report["riskmap"]["hazards"]
+    assert pothole["depth_status"] == "ok" and abs(pothole["depth_m"] - 0.08) < 0.01
+    assert report["riskmap"]["no_vlm_totals"][0] < pothole["total"]
+    assert (tmp_path / report["riskmap"]["heat_view"]).read_bytes().startswith(b"\x89PNG")
     plans = report["plans"]
-    assert plans["dwa"]["closest_to_pothole_m"] < 0.6  # through the pothole
-    assert plans["full"]["closest_to_pothole_m"] > 1.0 and plans["no-vlm"]["closest_to_pothole_m"] > 1.0
-    assert plans["full"]["max_cost"] > plans["no-vlm"]["max_cost"]
+    assert plans["dwa"]["body_touches_pothole"]
+    assert not plans["full"]["body_touches_pothole"] and not plans["no-vlm"]["body_touches_pothole"]

@@ -10,18 +10,19 @@ from service.api.errors import ApiError
 from service.serving.context import Deadline, Services
 
 
-def get_services(request: Request) -> Services:
+# Every dependency is async: FastAPI runs plain functions in a thread pool, a thread hop per request.
+async def get_services(request: Request) -> Services:
     return request.app.state.services
 
 
-def get_deadline(request: Request) -> Deadline:
+async def get_deadline(request: Request) -> Deadline:
     return Deadline(request.app.state.services.settings.request_timeout_s)
 
 
 def require_content_type(*accepted: str):
     """415 unless the request's Content-Type is one of ``accepted``."""
 
-    def check(request: Request) -> None:
+    async def check(request: Request) -> None:
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if content_type not in accepted:
             raise ApiError(

@@ -3,10 +3,13 @@ the number 0, numbers must be finite, and unknown fields are refused so that typ
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Annotated, Literal
 
+from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
+from service.backends.base import ReasonedHazard
 from service.core.planner import PLANNER_BOUNDS
 
 MAX_OBSTACLES = 64
@@ -42,6 +45,10 @@ class Hazard(ResponseModel):
     label: str
     risk: float
     reasoning: str
+
+    @classmethod
+    def listed(cls, hazards: Sequence[ReasonedHazard]) -> list[Hazard]:
+        return [cls(label=h.label, risk=h.risk, reasoning=h.reasoning) for h in hazards]
 
 
 # ---- /reason ----------------------------------------------------------------------------------------------------
@@ -224,3 +231,9 @@ class Ready(ResponseModel):
     alive: int
     queue_depth: int
     cache: str
+
+
+def json_response(model: BaseModel) -> Response:
+    """The model serialized once. Returning the model itself would make FastAPI validate it again against the
+    route's response_model, which stays declared for the OpenAPI document."""
+    return Response(model.model_dump_json(), media_type="application/json")

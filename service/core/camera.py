@@ -22,6 +22,9 @@ NEAR_PLANE_M = 0.1
 RIGIDITY_TOLERANCE = 1e-3
 """How far ``R^T R`` may stray from the identity (and det R from 1): room for JSON round-off."""
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_IDENTITY = np.eye(3)
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -71,10 +74,10 @@ class Extrinsics:
             raise InputError("extrinsics", f"must be a 4x4 matrix, got shape {list(matrix.shape)}")
         if not np.isfinite(matrix).all():
             raise InputError("extrinsics", "must contain only finite numbers")
-        if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=RIGIDITY_TOLERANCE):
+        if np.abs(matrix[3] - _LAST_ROW).max() > RIGIDITY_TOLERANCE:
             raise InputError("extrinsics", "last row must be [0, 0, 0, 1]")
         rotation = matrix[:3, :3]
-        if not np.allclose(rotation.T @ rotation, np.eye(3), atol=RIGIDITY_TOLERANCE):
+        if np.abs(rotation.T @ rotation - _IDENTITY).max() > RIGIDITY_TOLERANCE:
             raise InputError("extrinsics", "rotation block is not orthonormal: T_cw must be a rigid transform")
         if abs(np.linalg.det(rotation) - 1.0) > RIGIDITY_TOLERANCE:
             raise InputError("extrinsics", "rotation block has determinant -1 (a reflection), not +1")

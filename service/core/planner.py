@@ -148,7 +148,8 @@ class PlanRequest:
         if self.risk_map is not None:
             if self.risk_map.ndim != 2 or min(self.risk_map.shape) < 2:
                 raise InputError("riskmap", f"must be an (H, W) map of at least 2x2, got {list(self.risk_map.shape)}")
-            if not bool(torch.isfinite(self.risk_map).all()):
+            # One reduction instead of an elementwise check: any NaN or infinity makes the sum non-finite.
+            if not bool(torch.isfinite(self.risk_map.sum())):
                 raise InputError("riskmap", "must contain only finite costs")
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import time
 
 from fastapi import APIRouter
+from fastapi.responses import Response
 
 from service.api.deps import DeadlineDep, ServicesDep, require_content_type
 from service.api.errors import COMMON_ERRORS, ApiError, error_responses
-from service.api.schemas import PlanBody, PlanCost, PlanResponse, TrajectoryPoint
+from service.api.schemas import PlanBody, PlanCost, PlanResponse, TrajectoryPoint, json_response
 from service.core.camera import Extrinsics, Intrinsics
 from service.core.planner import BikeState, Obstacle
 from service.serving.plan import RiskMapNotFoundError, plan, planner_config
@@ -24,7 +25,7 @@ router = APIRouter(tags=["plan"])
     responses=error_responses(400, 404, *COMMON_ERRORS),
     dependencies=[require_content_type("application/json")],
 )
-async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep) -> PlanResponse:
+async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep) -> Response:
     started = time.perf_counter()
     overrides = body.planner.model_dump(exclude_none=True, exclude={"weights"}) if body.planner else {}
     weights = body.planner.weights.model_dump(exclude_none=True) if body.planner and body.planner.weights else {}
@@ -48,18 +49,20 @@ async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep
             f"{services.settings.riskmap_ttl_s:g} s); post the frame to /riskmap again",
             "riskmap_id",
         ) from None
-    return PlanResponse(
-        a=result.accel,
-        delta_dot=result.steer_rate,
-        cost=PlanCost(**result.cost),
-        terms=PlanCost(total=result.cost["total"], **result.terms),
-        trajectory=[
-            TrajectoryPoint(x=p.x, y=p.y, yaw=p.yaw, v=p.v, steer=p.steer, lean=p.lean) for p in result.trajectory
-        ],
-        feasible=result.feasible,
-        feasible_rollouts=result.feasible_rollouts,
-        rollouts=result.rollouts,
-        message=result.message,
-        riskmap_id=body.riskmap_id,
-        latency_ms=(time.perf_counter() - started) * 1e3,
+    return json_response(
+        PlanResponse(
+            a=result.accel,
+            delta_dot=result.steer_rate,
+            cost=PlanCost(**result.cost),
+            terms=PlanCost(total=result.cost["total"], **result.terms),
+            trajectory=[
+                TrajectoryPoint(x=p.x, y=p.y, yaw=p.yaw, v=p.v, steer=p.steer, lean=p.lean) for p in result.trajectory
+            ],
+            feasible=result.feasible,
+            feasible_rollouts=result.feasible_rollouts,
+            rollouts=result.rollouts,
+            message=result.message,
+            riskmap_id=body.riskmap_id,
+            latency_ms=(time.perf_counter() - started) * 1e3,
+        )
     )

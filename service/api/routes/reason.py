@@ -6,11 +6,12 @@ import time
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Request, UploadFile
+from fastapi.responses import Response
 from pydantic import FiniteFloat
 
 from service.api.deps import DeadlineDep, ServicesDep, check_form_fields, require_content_type
 from service.api.errors import COMMON_ERRORS, error_responses
-from service.api.schemas import Hazard, ReasonResponse
+from service.api.schemas import Hazard, ReasonResponse, json_response
 from service.imaging import decode_image
 from service.serving.reason import reason
 
@@ -47,20 +48,22 @@ async def post_reason(
     speed: Speed,
     lean: Lean = 0.0,
     scene_id: SceneId = None,
-) -> ReasonResponse:
+) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
     frame = decode_image(await image.read(), "image", services.settings.max_image_pixels)
     outcome = await reason(services, frame, speed, lean, scene_id, deadline)
     reasoning = outcome.reasoning
-    return ReasonResponse(
-        scene_key=outcome.scene_key,
-        cached=outcome.cached,
-        model=services.reasoner_model,
-        prompt_version=services.prompt_version,
-        degraded=reasoning.degraded,
-        degraded_reason=reasoning.degraded_reason,
-        hazards=[Hazard(label=h.label, risk=h.risk, reasoning=h.reasoning) for h in reasoning.hazards],
-        summary=reasoning.summary,
-        latency_ms=(time.perf_counter() - started) * 1e3,
+    return json_response(
+        ReasonResponse(
+            scene_key=outcome.scene_key,
+            cached=outcome.cached,
+            model=services.reasoner_model,
+            prompt_version=services.prompt_version,
+            degraded=reasoning.degraded,
+            degraded_reason=reasoning.degraded_reason,
+            hazards=Hazard.listed(reasoning.hazards),
+            summary=reasoning.summary,
+            latency_ms=(time.perf_counter() - started) * 1e3,
+        )
     )

@@ -15,7 +15,15 @@ from pydantic import FiniteFloat, TypeAdapter, ValidationError
 from service.api.deps import DeadlineDep, ServicesDep, check_form_fields, require_content_type
 from service.api.errors import COMMON_ERRORS, ApiError, error_responses
 from service.api.routes.reason import ImageFile, Lean, SceneId, Speed
-from service.api.schemas import BoundingBox, Hazard, HazardFactors, HazardIn, ReasonUsed, RiskmapResponse
+from service.api.schemas import (
+    BoundingBox,
+    Hazard,
+    HazardFactors,
+    HazardIn,
+    ReasonUsed,
+    RiskmapResponse,
+    json_response,
+)
 from service.backends.base import ReasonedHazard
 from service.core.camera import Intrinsics
 from service.imaging import decode_depth, decode_image, encode_png16, heat_overlay
@@ -107,7 +115,7 @@ def _response(answer: RiskmapAnswer, segmenter: str, started: float) -> RiskmapR
             scene_key=summary.scene_key,
             cached=summary.cached,
             degraded=summary.degraded,
-            hazards=[Hazard(label=h.label, risk=h.risk, reasoning=h.reasoning) for h in summary.hazards],
+            hazards=Hazard.listed(summary.hazards),
             unlocalized=outcome.unlocalized,
         ),
         latency_ms=(time.perf_counter() - started) * 1e3,
@@ -137,7 +145,7 @@ async def post_riskmap(
     cy: Principal = None,
     hazards: HazardsField = None,
     mode: ModeField = "full",
-) -> RiskmapResponse | Response:
+) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
     settings = services.settings
@@ -163,7 +171,7 @@ async def post_riskmap(
         png = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
         headers = {"X-Riskmap-Id": answer.riskmap_id, "X-Max-Cost": repr(answer.outcome.max_cost)}
         return Response(png, media_type="image/png", headers=headers)
-    return _response(answer, services.segmenter_name, started)
+    return json_response(_response(answer, services.segmenter_name, started))
 
 
 @router.get(
