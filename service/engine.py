@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from service.backends.base import Reasoner, Reasoning, Segmenter
 from service.backends.classical import ClassicalSegmenter
@@ -64,6 +65,7 @@ class RiskmapOutcome:
 
 class DeviceEngine:
     def __init__(self, device: str, settings: Settings) -> None:
+        torch.empty(1, device=device)  # a device that is not there fails the worker's load here, saying why
         self.device = device
         self.planner = Planner(device=device)
         self.reasoner = build_reasoner(settings)

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import httpx
 import pytest
+import redis
 from fastapi import FastAPI
 
 from service.app import create_app
-from service.server import serving_in_thread
+from service.server import free_port, serving_in_thread
 from service.settings import Settings
 from service.synthetic import Pothole, RoadScene, road_frame, road_scene
 
@@ -54,3 +59,48 @@ def sample() -> Sample:
     scene = road_scene([POTHOLE])
     frame = road_frame(scene)
     return Sample(scene, cv2.imencode(".jpg", frame)[1].tobytes(), cv2.imencode(".png", frame)[1].tobytes())
+
+
+def wait_for_ping(process: subprocess.Popen[bytes], port: int, log: Path, deadline_s: float = 10.0) -> None:
+    client = redis.Redis(host="127.0.0.1", port=port, socket_timeout=0.5, socket_connect_timeout=0.5)
+    deadline = time.monotonic() + deadline_s
+    try:
+        while True:
+            if process.poll() is not None:
+                pytest.fail(f"redis-server exited with {process.returncode}:\n{log.read_text()}")
+            try:
+                if client.ping():
+                    return
+            except redis.exceptions.ConnectionError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"redis-server did not answer PING within {deadline_s} s:\n{log.read_text()}")
+            time.sleep(0.02)  # polling a starting server, bounded by the deadline above
+    finally:
+        client.close()
+
+
+@pytest.fixture(scope="session")
+def redis_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A throwaway redis-server on a free loopback port, without persistence."""
+    server = shutil.which("redis-server")
+    if server is None:
+        pytest.fail("redis-server is required: apt-get install redis-server")
+    port = free_port()
+    log = tmp_path_factory.mktemp("redis") / "redis.log"
+    with log.open("wb") as log_file:
+        process = subprocess.Popen(
+            [server, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        wait_for_ping(process, port, log)
+        yield f"redis://127.0.0.1:{port}/0"
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()

@@ -1,72 +1,17 @@
 from __future__ import annotations
 
 import asyncio
-import shutil
-import socket
-import subprocess
 import time
 import uuid
-from collections.abc import Awaitable, Callable, Iterator
-from pathlib import Path
+from collections.abc import Awaitable, Callable
 
 import pytest
 import redis
 import redis.asyncio
 
 from service.cache import CacheSettings, RedisStore, SceneCache, StoreUnavailable
+from service.server import free_port
 from tests.service.test_cache import assert_riskmap_round_trip, assert_single_flight
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def wait_for_ping(process: subprocess.Popen[bytes], port: int, log: Path, deadline_s: float = 10.0) -> None:
-    client = redis.Redis(host="127.0.0.1", port=port, socket_timeout=0.5, socket_connect_timeout=0.5)
-    deadline = time.monotonic() + deadline_s
-    try:
-        while True:
-            if process.poll() is not None:
-                pytest.fail(f"redis-server exited with {process.returncode}:\n{log.read_text()}")
-            try:
-                if client.ping():
-                    return
-            except redis.exceptions.ConnectionError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"redis-server did not answer PING within {deadline_s} s:\n{log.read_text()}")
-            time.sleep(0.02)  # polling a starting server, bounded by the deadline above
-    finally:
-        client.close()
-
-
-@pytest.fixture(scope="module")
-def redis_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A throwaway redis-server on a free loopback port, without persistence."""
-    server = shutil.which("redis-server")
-    if server is None:
-        pytest.fail("redis-server is required: apt-get install redis-server")
-    port = free_port()
-    log = tmp_path_factory.mktemp("redis") / "redis.log"
-    with log.open("wb") as log_file:
-        process = subprocess.Popen(
-            [server, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-        )
-    try:
-        wait_for_ping(process, port, log)
-        yield f"redis://127.0.0.1:{port}/0"
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
 
 Scenario = Callable[[RedisStore, redis.asyncio.Redis, str], Awaitable[None]]
 
