@@ -66,6 +66,11 @@ class RiskmapOutcome:
 class DeviceEngine:
     def __init__(self, device: str, settings: Settings) -> None:
         torch.empty(1, device=device)  # a device that is not there fails the worker's load here, saying why
+        if torch.device(device).type == "cpu":
+            # Measured here: from a thread other than the main one, torch's intra-op threads add overhead and no
+            # speed (a 441-rollout plan 3.4 ms with two, 2.0 ms with one; 10,000 rollouts 15 ms either way). A CPU
+            # worker therefore computes on one thread, and the CPU gets one worker per core (ARAS_DEVICES).
+            torch.set_num_threads(1)
         self.device = device
         self.planner = Planner(device=device)
         self.reasoner = build_reasoner(settings)

@@ -171,6 +171,11 @@ def _decode(data: bytes, field: str, max_pixels: int | None, flags: int) -> tupl
     return info, image
 
 
+def check_image(data: bytes, field: str, max_pixels: int) -> ImageInfo:
+    """Every check ``decode_image`` makes before decoding (format, size, a complete file), without decoding."""
+    return _guard(data, field, max_pixels)
+
+
 def decode_image(data: bytes, field: str, max_pixels: int) -> np.ndarray:
     """A JPEG or PNG upload as an (H, W, 3) uint8 BGR frame, or ImageError.
 

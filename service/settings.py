@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Literal
 
 from pydantic import Field
@@ -15,7 +16,7 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=1, le=65535)
     devices: str | None = None
     """Comma-separated torch devices, one worker each ("cpu,cpu", "cuda:0,cuda:1"); default: every CUDA device,
-    else one CPU worker."""
+    else one CPU worker per core."""
     queue_size: int = Field(64, ge=1, le=100_000)
     """Jobs waiting per worker before requests are refused with 429."""
     max_batch: int = Field(32, ge=1, le=1024)
@@ -48,4 +49,4 @@ class Settings(BaseSettings):
         import torch
 
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        return [f"cuda:{index}" for index in range(count)] or ["cpu"]
+        return [f"cuda:{index}" for index in range(count)] or ["cpu"] * (os.cpu_count() or 1)

@@ -12,6 +12,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
+import numpy as np
 import torch
 
 from service.core.camera import Extrinsics, Intrinsics
@@ -137,8 +138,9 @@ class PlanRequest:
     goal_y: float
     intrinsics: Intrinsics
     extrinsics: Extrinsics
-    risk_map: torch.Tensor | None = None
-    """(H, W) cost in the image of the frame whose camera is given; None = the plain DWA baseline."""
+    risk_map: torch.Tensor | np.ndarray | None = None
+    """(H, W) cost in the image of the frame whose camera is given; None = the plain DWA baseline. A numpy array
+    is checked with numpy, so building a request does no torch work on the caller's thread."""
     obstacles: Sequence[Obstacle] = ()
     config: PlannerConfig = field(default_factory=PlannerConfig)
 
@@ -149,7 +151,7 @@ class PlanRequest:
             if self.risk_map.ndim != 2 or min(self.risk_map.shape) < 2:
                 raise InputError("riskmap", f"must be an (H, W) map of at least 2x2, got {list(self.risk_map.shape)}")
             # One reduction instead of an elementwise check: any NaN or infinity makes the sum non-finite.
-            if not bool(torch.isfinite(self.risk_map.sum())):
+            if not math.isfinite(float(self.risk_map.sum())):
                 raise InputError("riskmap", "must contain only finite costs")
 
 
@@ -290,7 +292,8 @@ class Planner:
         config, dtype, device = requests[0].config, torch.float32, self.device
         waypoint_risk = None
         if requests[0].risk_map is not None:
-            maps = torch.stack([r.risk_map for r in requests if r.risk_map is not None]).to(device, dtype)
+            maps = torch.stack([torch.as_tensor(r.risk_map) for r in requests if r.risk_map is not None])
+            maps = maps.to(device, dtype)
             height, width = maps.shape[-2:]
             homography = torch.stack(
                 [

@@ -5,8 +5,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 
-import torch
-
 from service.core.camera import Extrinsics, Intrinsics
 from service.core.planner import BikeState, Obstacle, PlannerConfig, PlanRequest, PlanResult
 from service.serving.context import Deadline, Services
@@ -38,6 +36,6 @@ async def plan(
         stored = await services.riskmaps.get(riskmap_id)
         if stored is None:
             raise RiskMapNotFoundError(riskmap_id)
-        risk_map = torch.from_numpy(stored.cost)
+        risk_map = stored.cost
     request = PlanRequest(state, goal[0], goal[1], intrinsics, extrinsics, risk_map, tuple(obstacles), config)
     return await services.pool.submit("plan", request, deadline.remaining())

@@ -10,6 +10,7 @@ import numpy as np
 from service.backends.base import ReasonedHazard, Reasoning
 from service.cache.keys import perceptual_hash
 from service.engine import ReasonJob
+from service.imaging import decode_image
 from service.serving.context import Deadline, Services
 
 
@@ -31,19 +32,27 @@ def _decode(data: bytes) -> Reasoning:
 
 
 async def reason(
-    services: Services, frame: np.ndarray, speed: float, lean: float, scene_id: str | None, deadline: Deadline
+    services: Services,
+    image: bytes,
+    frame: np.ndarray | None,
+    speed: float,
+    lean: float,
+    scene_id: str | None,
+    deadline: Deadline,
 ) -> ReasonOutcome:
+    """``image`` is the upload, already checked (``check_image``); ``frame`` its decoded pixels when the caller has
+    them. With a ``scene_id`` a cache hit decodes nothing; without one the frame is decoded for its hash."""
+    max_pixels = services.settings.max_image_pixels
+    if scene_id is None and frame is None:
+        frame = decode_image(image, "image", max_pixels)
+    frame_hash = None if scene_id is not None else perceptual_hash(frame)
     key = await services.scenes.key_for(
-        services.reasoner_model,
-        services.prompt_version,
-        speed,
-        lean,
-        scene_id,
-        None if scene_id is not None else perceptual_hash(frame),
+        services.reasoner_model, services.prompt_version, speed, lean, scene_id, frame_hash
     )
 
     async def ask() -> bytes:
-        answer = await services.pool.submit("reason", ReasonJob(frame, speed, lean), deadline.remaining())
+        pixels = frame if frame is not None else decode_image(image, "image", max_pixels)
+        answer = await services.pool.submit("reason", ReasonJob(pixels, speed, lean), deadline.remaining())
         return _encode(answer)
 
     # A degraded answer is served but not cached: the next request tries the reasoner again.

@@ -43,6 +43,7 @@ class RiskmapAnswer:
 
 async def _hazards_to_map(
     services: Services,
+    image: bytes,
     frame: np.ndarray,
     speed: float,
     lean: float,
@@ -56,7 +57,7 @@ async def _hazards_to_map(
     if mode == "no-vlm":
         hazards = [ReasonedHazard(label, 0.0, "no reasoning (mode no-vlm)") for label in DEFAULT_VOCABULARY]
         return ReasonSummary("none", None, None, False, False, hazards)
-    outcome = await reason(services, frame, speed, lean, scene_id, deadline)
+    outcome = await reason(services, image, frame, speed, lean, scene_id, deadline)
     return ReasonSummary(
         "reasoner",
         services.reasoner_model,
@@ -69,6 +70,7 @@ async def _hazards_to_map(
 
 async def build_riskmap(
     services: Services,
+    image: bytes,
     frame: np.ndarray,
     speed: float,
     lean: float,
@@ -79,7 +81,7 @@ async def build_riskmap(
     mode: Mode,
     deadline: Deadline,
 ) -> RiskmapAnswer:
-    summary = await _hazards_to_map(services, frame, speed, lean, scene_id, given, mode, deadline)
+    summary = await _hazards_to_map(services, image, frame, speed, lean, scene_id, given, mode, deadline)
     # A degraded reasoner carries on without the contextual term, exactly like the w/o-VLM ablation.
     weights = FusionWeights().without_vlm() if mode == "no-vlm" or summary.degraded else FusionWeights()
     job = RiskmapJob(

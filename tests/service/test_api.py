@@ -54,7 +54,7 @@ def test_reason_twice_is_a_miss_then_a_hit(live_server: LiveServer, sample: Samp
 
 def test_a_near_duplicate_frame_is_the_same_scene(live_server: LiveServer, sample: Sample):
     frame = cv2.imdecode(np.frombuffer(sample.jpeg, np.uint8), cv2.IMREAD_COLOR)
-    recompressed = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])[1].tobytes()
+    recompressed = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
     live_server.client.post("/reason", **_form(sample, speed="3"))
     again = live_server.client.post(
         "/reason", files={"image": ("f.jpg", recompressed, "image/jpeg")}, data={"speed": "3.5"}

@@ -12,7 +12,7 @@ from pydantic import FiniteFloat
 from service.api.deps import DeadlineDep, ServicesDep, check_form_fields, require_content_type
 from service.api.errors import COMMON_ERRORS, error_responses
 from service.api.schemas import Hazard, ReasonResponse, json_response
-from service.imaging import decode_image
+from service.imaging import check_image
 from service.serving.reason import reason
 
 router = APIRouter(tags=["reason"])
@@ -51,8 +51,9 @@ async def post_reason(
 ) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
-    frame = decode_image(await image.read(), "image", services.settings.max_image_pixels)
-    outcome = await reason(services, frame, speed, lean, scene_id, deadline)
+    data = await image.read()
+    check_image(data, "image", services.settings.max_image_pixels)
+    outcome = await reason(services, data, None, speed, lean, scene_id, deadline)
     reasoning = outcome.reasoning
     return json_response(
         ReasonResponse(

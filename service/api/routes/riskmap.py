@@ -149,7 +149,8 @@ async def post_riskmap(
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
     settings = services.settings
-    frame = decode_image(await image.read(), "image", settings.max_image_pixels)
+    data = await image.read()
+    frame = decode_image(data, "image", settings.max_image_pixels)
     intrinsics = _intrinsics(fx, fy, cx, cy)
     depth_map = None
     if depth is not None and settings.depth == "provided":
@@ -165,7 +166,7 @@ async def post_riskmap(
                 "depth",
             )
     answer = await build_riskmap(
-        services, frame, speed, lean, scene_id, depth_map, intrinsics, _parse_hazards(hazards), mode, deadline
+        services, data, frame, speed, lean, scene_id, depth_map, intrinsics, _parse_hazards(hazards), mode, deadline
     )
     if "image/png" in request.headers.get("accept", ""):
         png = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
