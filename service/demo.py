@@ -13,12 +13,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-import cv2
 import httpx
 
 from service.app import create_app
 from service.core.dynamics import BikeParams
-from service.imaging import encode_depth_png
+from service.imaging import encode_depth_png, encode_jpeg
 from service.runtime import tune_allocator
 from service.server import serving_in_thread
 from service.settings import Settings
@@ -54,7 +53,7 @@ def _plan_summary(answer: dict[str, Any]) -> dict[str, Any]:
 
 def run_demo() -> dict[str, Any]:
     scene = road_scene([POTHOLE], noise_m=0.003)
-    jpeg = cv2.imencode(".jpg", road_frame(scene))[1].tobytes()
+    jpeg = encode_jpeg(road_frame(scene))
     intrinsics = {
         "fx": scene.intrinsics.fx,
         "fy": scene.intrinsics.fy,

@@ -15,9 +15,9 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-import cv2
 import httpx
 
+from service.imaging import encode_jpeg
 from service.server import free_port
 from service.synthetic import Pothole, road_frame, road_scene
 
@@ -64,7 +64,7 @@ def _median_ms(call: Callable[[], httpx.Response], requests: int) -> float:
 
 def run_http_benchmark(url: str | None = None, requests: int = 300) -> dict[str, object]:
     scene = road_scene([Pothole(x=11.0, y=0.0, semi_x=0.8, semi_y=0.6, depth=0.08)])
-    jpeg = cv2.imencode(".jpg", road_frame(scene))[1].tobytes()
+    jpeg = encode_jpeg(road_frame(scene))
     k = scene.intrinsics
     with _service(url) as base, httpx.Client(base_url=base, timeout=30.0) as client:
 

@@ -26,7 +26,7 @@ class StoredRiskMap:
     cost: np.ndarray
     """(H, W) float32 fused cost."""
     max_cost: float
-    frame_jpeg: bytes
+    frame_image: bytes
     """The frame the map was computed on, for the colour view."""
     meta: dict[str, object]
     """JSON-serialisable details: hazard breakdown, reasoning, intrinsics..."""
@@ -50,11 +50,11 @@ def serialize(record: StoredRiskMap) -> bytes:
             "max_cost": float(record.max_cost),
             "meta": record.meta,
             "cost_bytes": len(payload),
-            "jpeg_bytes": len(record.frame_jpeg),
+            "image_bytes": len(record.frame_image),
         },
         separators=(",", ":"),
     ).encode()
-    return b"".join((_HEADER_LENGTH.pack(len(header)), header, payload, record.frame_jpeg))
+    return b"".join((_HEADER_LENGTH.pack(len(header)), header, payload, record.frame_image))
 
 
 def deserialize(blob: bytes) -> StoredRiskMap:
@@ -66,7 +66,7 @@ def deserialize(blob: bytes) -> StoredRiskMap:
     if header.get("format") != _FORMAT:
         raise ValueError(f"unknown risk map record format {header.get('format')!r}")
     cost_end = start + header["cost_bytes"]
-    if len(view) != cost_end + header["jpeg_bytes"]:
+    if len(view) != cost_end + header["image_bytes"]:
         raise ValueError("truncated risk map record")
     height, width = header["shape"]
     payload = zlib.decompress(view[start:cost_end])
@@ -75,7 +75,7 @@ def deserialize(blob: bytes) -> StoredRiskMap:
     cost = np.zeros((height, width), dtype=_COST_DTYPE)
     cost[nonzero.reshape(height, width)] = np.frombuffer(payload, _COST_DTYPE, offset=mask_bytes)
     return StoredRiskMap(
-        cost=cost, max_cost=header["max_cost"], frame_jpeg=view[cost_end:].tobytes(), meta=header["meta"]
+        cost=cost, max_cost=header["max_cost"], frame_image=view[cost_end:].tobytes(), meta=header["meta"]
     )
 
 

@@ -13,7 +13,6 @@ from service.cache.riskmaps import StoredRiskMap
 from service.core.camera import Intrinsics
 from service.core.fusion import FusionWeights
 from service.engine import LabelledRisk, RiskmapJob, RiskmapOutcome
-from service.imaging import encode_jpeg
 from service.serving.context import Deadline, Services
 from service.serving.reason import reason
 
@@ -41,62 +40,54 @@ class RiskmapAnswer:
     mode: Mode
 
 
-async def _hazards_to_map(
-    services: Services,
-    image: bytes,
-    frame: np.ndarray,
-    speed: float,
-    lean: float,
-    scene_id: str | None,
-    given: Sequence[ReasonedHazard] | None,
-    mode: Mode,
-    deadline: Deadline,
-) -> ReasonSummary:
-    if given is not None:
-        return ReasonSummary("request", None, None, False, False, list(given))
-    if mode == "no-vlm":
+@dataclass(frozen=True)
+class RiskmapInput:
+    image: bytes
+    """The upload, for the cache key."""
+    frame: np.ndarray
+    speed: float
+    lean: float
+    scene_id: str | None
+    depth: np.ndarray | None
+    intrinsics: Intrinsics | None
+    given: Sequence[ReasonedHazard] | None
+    """Hazards from the request (an earlier /reason answer): the reasoner is skipped."""
+    mode: Mode
+
+
+async def _hazards_to_map(services: Services, request: RiskmapInput, deadline: Deadline) -> ReasonSummary:
+    if request.given is not None:
+        return ReasonSummary("request", None, None, False, False, list(request.given))
+    if request.mode == "no-vlm":
         hazards = [ReasonedHazard(label, 0.0, "no reasoning (mode no-vlm)") for label in DEFAULT_VOCABULARY]
         return ReasonSummary("none", None, None, False, False, hazards)
-    outcome = await reason(services, image, frame, speed, lean, scene_id, deadline)
+    outcome = await reason(
+        services, request.image, request.frame, request.speed, request.lean, request.scene_id, deadline
+    )
+    reasoning = outcome.reasoning
     return ReasonSummary(
-        "reasoner",
-        services.reasoner_model,
-        outcome.scene_key,
-        outcome.cached,
-        outcome.reasoning.degraded,
-        outcome.reasoning.hazards,
+        "reasoner", services.reasoner_model, outcome.scene_key, outcome.cached, reasoning.degraded, reasoning.hazards
     )
 
 
-async def build_riskmap(
-    services: Services,
-    image: bytes,
-    frame: np.ndarray,
-    speed: float,
-    lean: float,
-    scene_id: str | None,
-    depth: np.ndarray | None,
-    intrinsics: Intrinsics | None,
-    given: Sequence[ReasonedHazard] | None,
-    mode: Mode,
-    deadline: Deadline,
-) -> RiskmapAnswer:
-    summary = await _hazards_to_map(services, image, frame, speed, lean, scene_id, given, mode, deadline)
+async def build_riskmap(services: Services, request: RiskmapInput, deadline: Deadline) -> RiskmapAnswer:
+    summary = await _hazards_to_map(services, request, deadline)
     # A degraded reasoner carries on without the contextual term, exactly like the w/o-VLM ablation.
-    weights = FusionWeights().without_vlm() if mode == "no-vlm" or summary.degraded else FusionWeights()
+    ablated = request.mode == "no-vlm" or summary.degraded
     job = RiskmapJob(
-        frame=frame,
+        frame=request.frame,
         hazards=[LabelledRisk(h.label, h.risk) for h in summary.hazards],
-        weights=weights,
-        depth=depth,
-        intrinsics=intrinsics,
+        weights=FusionWeights().without_vlm() if ablated else FusionWeights(),
+        depth=request.depth,
+        intrinsics=request.intrinsics,
     )
     outcome: RiskmapOutcome = await services.pool.submit("riskmap", job, deadline.remaining())
     meta = {
         "hazards": [asdict(h) for h in outcome.hazards],
         "depth_status": outcome.depth_status,
-        "mode": mode,
+        "mode": request.mode,
     }
-    stored = StoredRiskMap(cost=outcome.cost, max_cost=outcome.max_cost, frame_jpeg=encode_jpeg(frame), meta=meta)
+    # The upload itself is the frame the colour view draws on: it is a JPEG or PNG already.
+    stored = StoredRiskMap(outcome.cost, outcome.max_cost, frame_image=request.image, meta=meta)
     riskmap_id = await services.riskmaps.put(stored)
-    return RiskmapAnswer(riskmap_id, outcome, summary, mode)
+    return RiskmapAnswer(riskmap_id, outcome, summary, request.mode)

@@ -101,7 +101,7 @@ def sample_riskmap() -> StoredRiskMap:
     ok, jpeg = cv2.imencode(".jpg", np.full((360, 640, 3), 90, dtype=np.uint8))
     assert ok
     meta: dict[str, object] = {"hazards": [{"kind": "pothole", "cost": 2.25}], "reasoning": "wet patch", "fx": 457.0}
-    return StoredRiskMap(cost=cost, max_cost=5.0, frame_jpeg=jpeg.tobytes(), meta=meta)
+    return StoredRiskMap(cost=cost, max_cost=5.0, frame_image=jpeg.tobytes(), meta=meta)
 
 
 async def assert_riskmap_round_trip(store: Store) -> None:
@@ -115,7 +115,7 @@ async def assert_riskmap_round_trip(store: Store) -> None:
     assert loaded.cost.dtype == np.float32
     assert loaded.cost.tobytes() == record.cost.tobytes()
     assert loaded.max_cost == record.max_cost
-    assert loaded.frame_jpeg == record.frame_jpeg
+    assert loaded.frame_image == record.frame_image
     assert loaded.meta == record.meta
     assert await riskmaps.get("0" * 32) is None
     assert cache_events(metrics, "riskmap", "hit") == 1
@@ -450,6 +450,6 @@ def test_riskmaps_expire() -> None:
 
 def test_riskmap_rejects_a_cost_that_is_not_a_2d_map() -> None:
     record = sample_riskmap()
-    flat = StoredRiskMap(cost=record.cost.ravel(), max_cost=5.0, frame_jpeg=b"", meta={})
+    flat = StoredRiskMap(cost=record.cost.ravel(), max_cost=5.0, frame_image=b"", meta={})
     with pytest.raises(ValueError, match="cost"):
         asyncio.run(RiskMapStore(MemoryStore(), ttl_s=60.0).put(flat))

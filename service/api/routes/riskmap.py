@@ -27,7 +27,7 @@ from service.api.schemas import (
 from service.backends.base import ReasonedHazard
 from service.core.camera import Intrinsics
 from service.imaging import decode_depth, decode_image, encode_png16, heat_overlay
-from service.serving.riskmap import RiskmapAnswer, build_riskmap
+from service.serving.riskmap import RiskmapAnswer, RiskmapInput, build_riskmap
 
 router = APIRouter(tags=["riskmap"])
 
@@ -165,9 +165,9 @@ async def post_riskmap(
                 f"{frame.shape[1]}x{frame.shape[0]}",
                 "depth",
             )
-    answer = await build_riskmap(
-        services, data, frame, speed, lean, scene_id, depth_map, intrinsics, _parse_hazards(hazards), mode, deadline
-    )
+    given = _parse_hazards(hazards)
+    request_input = RiskmapInput(data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode)
+    answer = await build_riskmap(services, request_input, deadline)
     if "image/png" in request.headers.get("accept", ""):
         png = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
         headers = {"X-Riskmap-Id": answer.riskmap_id, "X-Max-Cost": repr(answer.outcome.max_cost)}
@@ -195,5 +195,5 @@ async def get_riskmap_view(
             f"live ARAS_RISKMAP_TTL_S = {services.settings.riskmap_ttl_s:g} s)",
             "riskmap_id",
         )
-    frame = cv2.imdecode(np.frombuffer(stored.frame_jpeg, np.uint8), cv2.IMREAD_COLOR)
+    frame = cv2.imdecode(np.frombuffer(stored.frame_image, np.uint8), cv2.IMREAD_COLOR)
     return Response(heat_overlay(frame, stored.cost, stored.max_cost), media_type="image/png")
