@@ -103,12 +103,14 @@ class ObstacleCritic:
         rollouts = batch.rollouts
         if batch.obstacles.shape[1] == 0:
             return Score(torch.zeros_like(rollouts.x[:, -1]))
-        obstacles = batch.obstacles[:, :, None, None, :]  # (B, O, 1, 1, 3) against waypoints (B, 1, S, R)
-        dx = rollouts.x.unsqueeze(1) - obstacles[..., 0]
-        dy = rollouts.y.unsqueeze(1) - obstacles[..., 1]
-        gap = torch.hypot(dx, dy) - obstacles[..., 2] - batch.bike.width / 2
-        gap = gap.masked_fill(~batch.obstacle_valid[:, :, None, None], float("inf"))
-        clearance = gap.amin(dim=(1, 2))
+        # One obstacle at a time: memory stays one (B, S, R) tensor however many obstacles a request has.
+        clearance = torch.full_like(rollouts.x[:, 0], float("inf"))
+        for index in range(batch.obstacles.shape[1]):
+            obstacle = batch.obstacles[:, index, None, None, :]  # (B, 1, 1, 3)
+            gap = torch.hypot(rollouts.x - obstacle[..., 0], rollouts.y - obstacle[..., 1]).amin(dim=1)
+            gap = gap - obstacle[:, 0, :, 2] - batch.bike.width / 2
+            valid = batch.obstacle_valid[:, index, None]  # padding rows of shorter requests never bind
+            clearance = torch.where(valid, torch.minimum(clearance, gap), clearance)
         cost = (1.0 - clearance.clamp_min(0.0) / batch.obstacle_influence_m).clamp_min(0.0)
         return Score(cost, clearance >= 0.0)
 

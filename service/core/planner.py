@@ -60,6 +60,8 @@ PLANNER_BOUNDS: dict[str, Bound] = {
 """What a request may set; the planner refuses values outside these, naming the field."""
 
 MAX_STEPS = 200
+MAX_SAMPLES = 3_000_000
+"""Most rollouts × steps × lateral samples per request: bounds the memory one plan can take (~100 MB)."""
 _INTEGER_FIELDS = frozenset({"accel_samples", "steer_rate_samples", "random_samples", "lateral_samples", "seed"})
 
 
@@ -89,6 +91,11 @@ class PlannerConfig:
             raise InputError("planner.lateral_samples", "must be odd, so that the centre line is one of them")
         if self.steps > MAX_STEPS:
             raise InputError("planner.horizon_s", f"horizon_s / dt gives {self.steps} steps; at most {MAX_STEPS}")
+        samples = self.rollouts * self.steps * int(self.lateral_samples)
+        if samples > MAX_SAMPLES:
+            raise InputError(
+                "planner", f"rollouts × steps × lateral_samples = {samples:,} is more than {MAX_SAMPLES:,}; lower one"
+            )
 
     @property
     def steps(self) -> int:

@@ -157,6 +157,7 @@ def test_controls_stay_within_the_bikes_limits():
         (lambda: PlannerConfig(steer_rate_samples=2.5), "planner.steer_rate_samples"),
         (lambda: PlannerConfig(horizon_s=10.0, dt=0.02), "planner.horizon_s"),
         (lambda: CostWeights(risk=-1.0), "planner.weights.risk"),
+        (lambda: PlannerConfig(random_samples=20_000, horizon_s=10.0, dt=0.05), "planner"),
         (lambda: Obstacle(1.0, 1.0, 0.0), "obstacles.radius"),
         (lambda: _request(torch.full((HEIGHT, WIDTH), float("nan"))), "riskmap"),
         (lambda: _request(torch.zeros(3)), "riskmap"),
