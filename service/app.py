@@ -14,7 +14,7 @@ from service.api.routes import health, plan, reason, riskmap
 from service.cache.riskmaps import RiskMapStore
 from service.cache.scene_cache import CacheSettings, SceneCache
 from service.cache.stores import MemoryStore, RedisStore, Store
-from service.engine import DeviceEngine, build_reasoner, build_segmenter
+from service.engine import DeviceEngine, build_local_reasoner, build_remote_reasoner, segmenter_name
 from service.observability import new_metrics
 from service.pool import PoolSettings, WorkerPool
 from service.serving.context import Services
@@ -48,7 +48,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             metrics,
         )
         await pool.start()
-        reasoner = build_reasoner(settings)
+        remote = build_remote_reasoner(settings)
+        reasoner = remote or build_local_reasoner(settings)
+        assert reasoner is not None  # settings name one or the other
         cache_settings = CacheSettings(
             ttl_s=settings.cache_ttl_s,
             hamming_k=settings.hamming_k,
@@ -64,13 +66,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             riskmaps=RiskMapStore(store, settings.riskmap_ttl_s, metrics),
             reasoner_model=reasoner.model,
             prompt_version=reasoner.prompt_version,
-            segmenter_name=build_segmenter(settings).name,
+            segmenter_name=segmenter_name(settings),
+            remote_reasoner=remote,
         )
         try:
             yield
         finally:
             await pool.stop()
             await store.close()
+            if remote is not None:
+                await remote.aclose()
 
     app = FastAPI(title="ARAS", version=__version__, description=DESCRIPTION, lifespan=lifespan)
     install_error_handlers(app)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from service.backends.base import Reasoner, Reasoning, Segmenter
+from service.backends.base import DepthEstimator, Reasoner, Reasoning, RemoteReasoner, Segmenter
 from service.backends.classical import ClassicalSegmenter
 from service.backends.heuristic import HeuristicReasoner
 from service.core.camera import Intrinsics
@@ -23,12 +23,45 @@ from service.pool import BatchHandler
 from service.settings import Settings
 
 
-def build_reasoner(settings: Settings) -> Reasoner:
-    return HeuristicReasoner()
+def build_local_reasoner(settings: Settings) -> Reasoner | None:
+    """The reasoner a worker runs, or None when the reasoner is remote (awaited on the event loop instead)."""
+    return HeuristicReasoner() if settings.reasoner == "heuristic" else None
 
 
-def build_segmenter(settings: Settings) -> Segmenter:
+def build_remote_reasoner(settings: Settings) -> RemoteReasoner | None:
+    if settings.reasoner != "openai":
+        return None
+    from service.backends.openai_reasoner import OpenAIReasoner
+
+    key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
+    return OpenAIReasoner(
+        base_url=str(settings.openai_base_url),
+        model=str(settings.openai_model),
+        api_key=key,
+        timeout_s=settings.openai_timeout_s,
+        max_side=settings.openai_max_side,
+    )
+
+
+def build_segmenter(settings: Settings, device: str) -> Segmenter:
+    if settings.segmenter == "grounded-sam":
+        from service.backends.grounded_sam import GroundedSamSegmenter  # transformers only when it is used
+
+        return GroundedSamSegmenter(str(settings.gdino_path), str(settings.sam_path), device)
     return ClassicalSegmenter()
+
+
+def segmenter_name(settings: Settings) -> str:
+    """The segmenter's name without loading it (that happens on the workers)."""
+    return "grounded-sam" if settings.segmenter == "grounded-sam" else ClassicalSegmenter.name
+
+
+def build_depth_estimator(settings: Settings, device: str) -> DepthEstimator | None:
+    if settings.depth != "depth-anything":
+        return None
+    from service.backends.depth_anything import DepthAnythingEstimator
+
+    return DepthAnythingEstimator(str(settings.depth_model_path), device)
 
 
 @dataclass(frozen=True)
@@ -73,31 +106,49 @@ class DeviceEngine:
             torch.set_num_threads(1)
         self.device = device
         self.planner = Planner(device=device)
-        self.reasoner = build_reasoner(settings)
-        self.segmenter = build_segmenter(settings)
+        self.reasoner = build_local_reasoner(settings)
+        self.segmenter = build_segmenter(settings, device)
+        self.depth_estimator = build_depth_estimator(settings, device)
 
     def handlers(self) -> dict[str, BatchHandler]:
-        return {"plan": self.plan, "reason": self.reason, "riskmap": self.riskmap}
+        handlers: dict[str, BatchHandler] = {"plan": self.plan, "riskmap": self.riskmap}
+        if self.reasoner is not None:
+            handlers["reason"] = self.reason
+        return handlers
 
     def plan(self, requests: list[PlanRequest]) -> list[PlanResult]:
         return self.planner.plan_batch(requests)
 
     def reason(self, jobs: list[ReasonJob]) -> list[Reasoning]:
-        return [self.reasoner.reason(job.frame, job.speed, job.lean) for job in jobs]
+        reasoner = self.reasoner
+        assert reasoner is not None  # the handler is registered only with a local reasoner
+        return [reasoner.reason(job.frame, job.speed, job.lean) for job in jobs]
 
     def riskmap(self, jobs: list[RiskmapJob]) -> list[RiskmapOutcome]:
         return [self._riskmap(job) for job in jobs]
 
+    def _depth(self, job: RiskmapJob, masks: list[np.ndarray]) -> list[DepthEstimate]:
+        """Depth below the road plane per mask: from the request's depth image, else the estimator's metric
+        depth. Relative depth gives no centimetres, so it leaves depth unknown and says so."""
+        depth = job.depth
+        if depth is None and self.depth_estimator is not None:
+            estimated = self.depth_estimator.estimate(job.frame)
+            if not estimated.metric:
+                return [DepthEstimate(None, "relative-depth") for _ in masks]
+            depth = estimated.depth
+        if depth is None:
+            return [DepthEstimate(None, "no-depth") for _ in masks]
+        if job.intrinsics is None:
+            return [DepthEstimate(None, "no-intrinsics") for _ in masks]
+        return estimate_hazard_depths(depth, masks, job.intrinsics)
+
     def _riskmap(self, job: RiskmapJob) -> RiskmapOutcome:
         height, width = job.frame.shape[:2]
         risk_by_label = {hazard.label.lower(): hazard.risk for hazard in job.hazards}
-        segments = self.segmenter.segment(job.frame, [hazard.label for hazard in job.hazards])
+        # A segmenter may answer a label it found nothing for with an empty mask: that label is unlocalized.
+        segments = [s for s in self.segmenter.segment(job.frame, [h.label for h in job.hazards]) if s.mask.any()]
         found = {segment.label.lower() for segment in segments}
-        estimates: list[DepthEstimate]
-        if job.depth is not None and job.intrinsics is not None:
-            estimates = estimate_hazard_depths(job.depth, [s.mask for s in segments], job.intrinsics)
-        else:
-            estimates = [DepthEstimate(None, "no-depth") for _ in segments]
+        estimates = self._depth(job, [segment.mask for segment in segments]) if segments else []
         hazards = [
             Hazard(
                 segment.label,

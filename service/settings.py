@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -37,11 +37,48 @@ class Settings(BaseSettings):
     riskmap_ttl_s: float = Field(600.0, gt=0.0)
     redis_url: str | None = None
     """When set, the scene cache and risk maps live in Redis, shared by every replica."""
-    reasoner: Literal["heuristic"] = "heuristic"
-    segmenter: Literal["classical"] = "classical"
-    depth: Literal["provided", "none"] = "provided"
-    """``provided``: use a depth image sent with /riskmap; ``none``: ignore depth (depth factor unknown)."""
+    reasoner: Literal["heuristic", "openai"] = "heuristic"
+    """``heuristic``: the embedded classical-CV rules (not a VLM); ``openai``: any OpenAI-compatible server."""
+    openai_base_url: str | None = None
+    """e.g. ``https://api.openai.com/v1``, or a local vLLM / Ollama / llama.cpp server's ``.../v1``."""
+    openai_model: str | None = None
+    openai_api_key: SecretStr | None = None
+    openai_timeout_s: float = Field(20.0, gt=0.0, le=600.0)
+    openai_max_side: int = Field(768, ge=64, le=4096)
+    """Longest side the frame is resized to before it is sent: image tokens dominate a VLM's latency."""
+    segmenter: Literal["classical", "grounded-sam"] = "classical"
+    gdino_path: str | None = None
+    """Local directory of a Grounding DINO checkpoint (transformers format)."""
+    sam_path: str | None = None
+    """Local directory of a SAM checkpoint (transformers format)."""
+    depth: Literal["provided", "depth-anything", "none"] = "provided"
+    """``provided``: a depth image sent with /riskmap; ``depth-anything``: estimated from the frame when none is
+    sent; ``none``: depth unknown (its factor is 0)."""
+    depth_model_path: str | None = None
+    """Local directory of a Depth Anything checkpoint (transformers format)."""
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    @model_validator(mode="after")
+    def _backends_are_configured(self) -> Settings:
+        needs = {
+            "ARAS_REASONER=openai": (
+                self.reasoner == "openai",
+                {"ARAS_OPENAI_BASE_URL": self.openai_base_url, "ARAS_OPENAI_MODEL": self.openai_model},
+            ),
+            "ARAS_SEGMENTER=grounded-sam": (
+                self.segmenter == "grounded-sam",
+                {"ARAS_GDINO_PATH": self.gdino_path, "ARAS_SAM_PATH": self.sam_path},
+            ),
+            "ARAS_DEPTH=depth-anything": (
+                self.depth == "depth-anything",
+                {"ARAS_DEPTH_MODEL_PATH": self.depth_model_path},
+            ),
+        }
+        for choice, (chosen, required) in needs.items():
+            missing = [name for name, value in required.items() if chosen and not value]
+            if missing:
+                raise ValueError(f"{choice} needs {', '.join(missing)}")
+        return self
 
     def device_list(self) -> list[str]:
         if self.devices:

@@ -53,3 +53,30 @@ class Segmenter(Protocol):
     def segment(self, frame: np.ndarray, labels: Sequence[str]) -> list[Segment]:
         """Masks for the hazards named by ``labels`` (any number per label, possibly none)."""
         ...
+
+
+class RemoteReasoner(Protocol):
+    """A reasoner behind a network call (a VLM server). It is awaited on the event loop, never on a worker: a
+    worker blocked for seconds on a VLM would stall every plan queued behind it."""
+
+    model: str
+    prompt_version: str
+
+    async def reason(self, frame: np.ndarray, speed: float, lean: float) -> Reasoning:
+        """Never raises for a failing model: the answer is then ``degraded`` with the reason."""
+        ...
+
+    async def aclose(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class DepthMap:
+    depth: np.ndarray
+    """(H, W) float32, aligned with the frame: metres when ``metric``, else relative depth (larger = farther)."""
+    metric: bool
+
+
+class DepthEstimator(Protocol):
+    name: str
+
+    def estimate(self, frame: np.ndarray) -> DepthMap: ...

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from service.backends.base import RemoteReasoner
 from service.cache.riskmaps import RiskMapStore
 from service.cache.scene_cache import SceneCache
 from service.cache.stores import Store
@@ -24,6 +25,8 @@ class Services:
     reasoner_model: str
     prompt_version: str
     segmenter_name: str
+    remote_reasoner: RemoteReasoner | None
+    """Set when the reasoner is a model server: it is awaited here, not queued on a worker."""
 
 
 class Deadline:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from dataclasses import asdict, dataclass
 
@@ -11,6 +12,7 @@ from service.backends.base import ReasonedHazard, Reasoning
 from service.cache.keys import perceptual_hash
 from service.engine import ReasonJob
 from service.imaging import decode_image
+from service.pool import DeadlineExceeded
 from service.serving.context import Deadline, Services
 
 
@@ -52,7 +54,14 @@ async def reason(
 
     async def ask() -> bytes:
         pixels = frame if frame is not None else decode_image(image, "image", max_pixels)
-        answer = await services.pool.submit("reason", ReasonJob(pixels, speed, lean), deadline.remaining())
+        if services.remote_reasoner is not None:
+            try:
+                remote = services.remote_reasoner.reason(pixels, speed, lean)
+                answer = await asyncio.wait_for(remote, deadline.remaining())
+            except TimeoutError:
+                raise DeadlineExceeded("the reasoner did not answer within the request's deadline") from None
+        else:
+            answer = await services.pool.submit("reason", ReasonJob(pixels, speed, lean), deadline.remaining())
         return _encode(answer)
 
     # A degraded answer is served but not cached: the next request tries the reasoner again.

@@ -153,7 +153,7 @@ async def post_riskmap(
     frame = decode_image(data, "image", settings.max_image_pixels)
     intrinsics = _intrinsics(fx, fy, cx, cy)
     depth_map = None
-    if depth is not None and settings.depth == "provided":
+    if depth is not None and settings.depth != "none":
         if intrinsics is None:
             raise ApiError(422, "missing_intrinsics", "a depth image needs the intrinsics fx, fy, cx, cy", "fx")
         depth_map = decode_depth(await depth.read(), "depth", settings.max_image_pixels)
