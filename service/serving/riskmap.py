@@ -55,18 +55,25 @@ class RiskmapInput:
     mode: Mode
 
 
+def _vocabulary(why: str) -> list[ReasonedHazard]:
+    return [ReasonedHazard(label, 0.0, why) for label in DEFAULT_VOCABULARY]
+
+
 async def _hazards_to_map(services: Services, request: RiskmapInput, deadline: Deadline) -> ReasonSummary:
     if request.given is not None:
         return ReasonSummary("request", None, None, False, False, list(request.given))
     if request.mode == "no-vlm":
-        hazards = [ReasonedHazard(label, 0.0, "no reasoning (mode no-vlm)") for label in DEFAULT_VOCABULARY]
-        return ReasonSummary("none", None, None, False, False, hazards)
+        return ReasonSummary("none", None, None, False, False, _vocabulary("no reasoning (mode no-vlm)"))
     outcome = await reason(
         services, request.image, request.frame, request.speed, request.lean, request.scene_id, deadline
     )
     reasoning = outcome.reasoning
+    # A failed reasoner names nothing; the map carries on as the w/o-VLM ablation does, over the known hazards.
+    hazards = (
+        _vocabulary(f"reasoner degraded: {reasoning.degraded_reason}") if reasoning.degraded else reasoning.hazards
+    )
     return ReasonSummary(
-        "reasoner", services.reasoner_model, outcome.scene_key, outcome.cached, reasoning.degraded, reasoning.hazards
+        "reasoner", services.reasoner_model, outcome.scene_key, outcome.cached, reasoning.degraded, hazards
     )
 
 

@@ -19,6 +19,7 @@ from service.app import create_app
 from service.server import free_port, serving_in_thread
 from service.settings import Settings
 from service.synthetic import Pothole, RoadScene, road_frame, road_scene
+from tests.service.vlm_stub import Stub, stub_app
 
 POTHOLE = Pothole(x=12.0, y=0.0, semi_x=1.0, semi_y=0.7, depth=0.08)
 
@@ -104,3 +105,20 @@ def redis_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()
+
+
+@pytest.fixture(scope="session")
+def vlm_server() -> Iterator[Stub]:
+    stub = Stub(url="")
+    with serving_in_thread(stub_app(stub)) as url:
+        stub.url = url + "/v1"
+        yield stub
+
+
+@pytest.fixture
+def stub(vlm_server: Stub) -> Stub:
+    """The stub VLM server, its script and records emptied for the test."""
+    vlm_server.script.clear()
+    vlm_server.bodies.clear()
+    vlm_server.headers.clear()
+    return vlm_server
