@@ -7,7 +7,9 @@ reasons about it, it scores what ``find_cues`` finds with the rules below (all r
 * puddle: 0.20 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): water costs grip, most when leaned over;
 * gravel: 0.25 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): as for water;
 * traffic cone: 0.30 + 0.30·strength, plus 0.20·min(speed / 20 m/s, 1): an obstacle to steer round;
-* a traffic cone marks roadwork, so it adds 0.15 to every surface hazard found with it.
+* a traffic cone marks roadwork, so it adds 0.15 to every surface hazard found with it;
+* a puddle touching a pothole is also named a water-filled pothole: the larger of the two risks plus 0.15, for
+  the water hides how deep the hole is.
 
 ``strength`` is the strongest cue of the kind, in [0, 1].
 """
@@ -18,6 +20,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from service.backends.base import ReasonedHazard, Reasoning
@@ -30,6 +33,9 @@ _FULL_SPEED = 20.0
 _FULL_LEAN = math.radians(45.0)
 """Lean at which the traction term saturates; about the most a road tyre gives."""
 _ROADWORK_BONUS = 0.15
+_CONCEALED_BONUS = 0.15
+_TOUCH_PX = 5
+"""Gap in pixels within which a puddle counts as lying in a pothole."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,9 @@ class HeuristicReasoner:
         by_kind = {kind: [cue for cue in cues if cue.kind == kind] for kind in KINDS}
         roadwork = bool(by_kind["traffic cone"])
         hazards = [_assess(kind, found, speed, lean, roadwork) for kind, found in by_kind.items() if found]
+        water_filled = _water_filled(by_kind, {hazard.label: hazard.risk for hazard in hazards})
+        if water_filled is not None:
+            hazards.append(water_filled)
         details: dict[str, object] = {
             "cues": [
                 {"kind": cue.kind, "strength": cue.strength, "area_ratio": cue.area_ratio, "centroid": cue.centroid}
@@ -99,6 +108,23 @@ def _assess(kind: str, cues: list[Cue], speed: float, lean: float, roadwork: boo
         text += f" + {bonus:.2f} for roadwork (a traffic cone is in view)"
     text += f" = {raw:.2f}" + (f", clipped to {risk:.2f}" if risk != raw else "") + f". {_NOT_A_VLM}"
     return ReasonedHazard(label=kind, risk=risk, reasoning=text)
+
+
+def _water_filled(by_kind: dict[str, list[Cue]], risks: dict[str, float]) -> ReasonedHazard | None:
+    """A water-filled pothole, when a puddle cue touches a pothole cue."""
+    if not by_kind["pothole"] or not by_kind["puddle"]:
+        return None
+    kernel = np.ones((2 * _TOUCH_PX + 1, 2 * _TOUCH_PX + 1), np.uint8)
+    puddles = np.logical_or.reduce([cue.mask for cue in by_kind["puddle"]])
+    if not any((cv2.dilate(cue.mask.astype(np.uint8), kernel) > 0)[puddles].any() for cue in by_kind["pothole"]):
+        return None
+    base = max(risks["pothole"], risks["puddle"])
+    risk = min(base + _CONCEALED_BONUS, 1.0)
+    text = (
+        f"a puddle touches a pothole: max(pothole {risks['pothole']:.2f}, puddle {risks['puddle']:.2f}) + "
+        f"{_CONCEALED_BONUS:.2f}, as the water hides its depth = {risk:.2f}. {_NOT_A_VLM}"
+    )
+    return ReasonedHazard(label="water-filled pothole", risk=risk, reasoning=text)
 
 
 def _count(kind: str, number: int) -> str:

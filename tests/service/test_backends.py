@@ -249,3 +249,22 @@ def test_a_malformed_frame_is_an_input_error(frame: np.ndarray):
 def test_a_non_finite_state_is_an_input_error():
     with pytest.raises(InputError, match="speed"):
         HeuristicReasoner().reason(_road(), math.nan, 0.0)
+
+
+def test_a_puddle_in_a_pothole_is_also_a_water_filled_pothole():
+    frame = _road()
+    cv2.ellipse(frame, (320, 290), (70, 24), 0, 0, 360, (45, 45, 48), -1)  # the hole
+    cv2.ellipse(frame, (320, 290), (40, 12), 0, 0, 360, (215, 205, 195), -1)  # water standing in it
+    hazards = {h.label: h for h in HeuristicReasoner().reason(frame, 10.0, 0.0).hazards}
+    assert {"pothole", "puddle", "water-filled pothole"} <= set(hazards)
+    filled = hazards["water-filled pothole"]
+    assert filled.risk > max(hazards["pothole"].risk, hazards["puddle"].risk)
+    assert "not a VLM" in filled.reasoning
+    masks = ClassicalSegmenter().segment(frame, ["water-filled pothole"])
+    assert masks and masks[0].mask.any()
+
+
+def test_a_puddle_apart_from_a_pothole_is_not_water_filled():
+    hazards = HeuristicReasoner().reason(_with_puddle(_with_pothole(_road())), 10.0, 0.0).hazards
+    labels = {h.label for h in hazards}
+    assert {"pothole", "puddle"} <= labels and "water-filled pothole" not in labels
