@@ -1,4 +1,4 @@
-"""The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``bench planner`` and ``bench http``."""
+"""The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``sim``, ``bench planner`` and ``bench http``."""
 
 from __future__ import annotations
 
@@ -14,6 +14,13 @@ def _parser() -> argparse.ArgumentParser:
     serve = commands.add_parser("serve", help="run the HTTP service (settings from ARAS_* environment variables)")
     serve.add_argument("--host", help="overrides ARAS_HOST")
     serve.add_argument("--port", type=int, help="overrides ARAS_PORT")
+    sim = commands.add_parser("sim", help="closed-loop trials of a scenario over HTTP (starts a service unless --url)")
+    sim.add_argument("--scenario", required=True, help="a scenario JSON file (clients/sim/scenarios/ has some)")
+    sim.add_argument("--method", choices=["dwa", "no-vlm", "full"], default="full")
+    sim.add_argument("--trials", type=int, help="default: the scenario's own count")
+    sim.add_argument("--seed", type=int, help="default: the scenario's own seed")
+    sim.add_argument("--url", help="a running service; default: start one on the embedded defaults")
+    sim.add_argument("--json", action="store_true", help="print one JSON object")
     spec = commands.add_parser("openapi", help="write the service's OpenAPI document")
     spec.add_argument("--out", default="openapi/openapi.json", help="path, or - for stdout")
     bench = commands.add_parser("bench", help="benchmarks that print figures")
@@ -38,6 +45,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from service.server import serve
 
         return serve(host=args.host, port=args.port)
+    if args.command == "sim":
+        from clients.sim.run import print_summary, run_sim
+
+        report = run_sim(args.scenario, args.method, args.trials, args.seed, args.url, progress=not args.json)
+        print_summary(report, args.json)
+        return 0
     if args.command == "openapi":
         from service.server import write_openapi
 

@@ -1,0 +1,175 @@
+"""What a trial scored, as the paper defines it: success (no contact with any hazard), exposure distance,
+clearance, goal reached and time to goal, peak lean and lateral acceleration, and the control rate achieved.
+
+Hazards are read through six attributes only (``kind, x, y, semi_x, semi_y, yaw``): each is an ellipse with
+half-axes ``semi_x, semi_y`` in its own frame, rotated by ``yaw`` about its centre ``(x, y)``. Every kind is an
+obstacle, signs included: the rider must keep the whole bike off potholes, puddles, gravel, cones and signs
+alike, so ``kind`` does not change the scoring.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from service.core.dynamics import BikeParams
+
+REAR_OVERHANG_M = 0.5
+"""The body footprint starts this far behind the rear-wheel reference point and runs ``length_m`` forward."""
+GRID_M = 0.1
+"""Largest spacing of the footprint sample grid for the contact test."""
+ELLIPSE_ARC_M = 0.01
+"""Largest arc between samples of a hazard's boundary for clearance (≤ 5 mm overestimate at a rectangle corner)."""
+
+Values = np.ndarray | float
+
+
+class Hazard(Protocol):
+    """The attributes of a world hazard the metrics rely on."""
+
+    @property
+    def kind(self) -> str: ...
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def semi_x(self) -> float: ...
+    @property
+    def semi_y(self) -> float: ...
+    @property
+    def yaw(self) -> float: ...
+
+
+@dataclass
+class TrialRecord:
+    """One trial's log, one entry per control step; ``lateral_accel`` is ``v² κ`` (or ``v · yaw rate``)."""
+
+    t: Sequence[float]
+    x: Sequence[float]
+    y: Sequence[float]
+    yaw: Sequence[float]
+    v: Sequence[float]
+    lean: Sequence[float]
+    steer: Sequence[float]
+    lateral_accel: Sequence[float]
+    goal: tuple[float, float]
+    hazards: Sequence[Hazard]
+    wall_time_s: float
+    steps: int
+    goal_radius_m: float = 2.0
+
+
+@dataclass(frozen=True)
+class TrialMetrics:
+    """A trial's scores; distances are ``inf`` when the world has no hazards, ``control_hz`` is NaN without a
+    wall-clock time."""
+
+    success: bool
+    exposure_distance_m: float
+    clearance_m: float
+    goal_reached: bool
+    time_to_goal_s: float | None
+    max_lean_deg: float
+    max_lateral_accel_mps2: float
+    control_hz: float
+
+
+def _into_frame(px: Values, py: Values, ox: Values, oy: Values, yaw: Values) -> tuple[np.ndarray, np.ndarray]:
+    """World points expressed in the frame at ``(ox, oy)`` rotated by ``yaw`` (broadcasting)."""
+    dx, dy = px - ox, py - oy
+    c, s = np.cos(yaw), np.sin(yaw)
+    return c * dx + s * dy, c * dy - s * dx
+
+
+def _footprint_points(length_m: float, width_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body-frame grid over the footprint rectangle, its boundary included, no coarser than ``GRID_M``."""
+    along = np.linspace(-REAR_OVERHANG_M, length_m - REAR_OVERHANG_M, math.ceil(length_m / GRID_M) + 1)
+    across = np.linspace(-width_m / 2, width_m / 2, math.ceil(width_m / GRID_M) + 1)
+    u, w = np.meshgrid(along, across)
+    return u.ravel(), w.ravel()
+
+
+def _contacts(
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    hazard: Hazard,
+    grid: tuple[np.ndarray, np.ndarray],
+    length_m: float,
+    width_m: float,
+) -> np.ndarray:
+    """Per step: does the footprint touch the hazard ellipse? A grid point inside the ellipse, or the hazard's
+    centre inside the footprint (a hazard smaller than a grid cell can slip between the points)."""
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    px = x[:, None] + c * grid[0] - s * grid[1]
+    py = y[:, None] + s * grid[0] + c * grid[1]
+    u, w = _into_frame(px, py, hazard.x, hazard.y, hazard.yaw)
+    inside = ((u / hazard.semi_x) ** 2 + (w / hazard.semi_y) ** 2 <= 1.0).any(axis=1)
+    cu, cw = _into_frame(hazard.x, hazard.y, x, y, yaw)
+    covers = (np.abs(cu - (length_m / 2 - REAR_OVERHANG_M)) <= length_m / 2) & (np.abs(cw) <= width_m / 2)
+    return inside | covers
+
+
+def _gap(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, hazard: Hazard, length_m: float, width_m: float) -> np.ndarray:
+    """Per step: distance from the footprint rectangle to the hazard's boundary. The boundary is sampled every
+    ``ELLIPSE_ARC_M`` and each sample's distance to the rectangle is exact (a box distance in the body frame);
+    0 where a sample lies on or in the rectangle. Containment is not seen here: ``_contacts`` covers it."""
+    samples = math.ceil(2 * math.pi * max(hazard.semi_x, hazard.semi_y) / ELLIPSE_ARC_M)
+    angle = np.linspace(0.0, 2 * math.pi, max(samples, 64), endpoint=False)
+    ex, ey = hazard.semi_x * np.cos(angle), hazard.semi_y * np.sin(angle)
+    c, s = math.cos(hazard.yaw), math.sin(hazard.yaw)
+    wx, wy = hazard.x + c * ex - s * ey, hazard.y + s * ex + c * ey
+    u, w = _into_frame(wx[None, :], wy[None, :], x[:, None], y[:, None], yaw[:, None])
+    du = np.maximum(np.abs(u - (length_m / 2 - REAR_OVERHANG_M)) - length_m / 2, 0.0)
+    dw = np.maximum(np.abs(w) - width_m / 2, 0.0)
+    return np.hypot(du, dw).min(axis=1)
+
+
+def trial_metrics(record: TrialRecord, params: BikeParams, length_m: float = 2.0) -> TrialMetrics:
+    """Score one trial; the footprint is ``length_m`` × ``params.width``, oriented by yaw."""
+    x, y, yaw = (np.asarray(values, dtype=float) for values in (record.x, record.y, record.yaw))
+    grid = _footprint_points(length_m, params.width)
+    exposure = clearance = math.inf
+    success = True
+    for hazard in record.hazards:
+        contact = _contacts(x, y, yaw, hazard, grid, length_m, params.width)
+        success = success and not contact.any()
+        gap = np.where(contact, 0.0, _gap(x, y, yaw, hazard, length_m, params.width))
+        clearance = min(clearance, float(gap.min(initial=math.inf)))
+        exposure = min(exposure, float(np.hypot(x - hazard.x, y - hazard.y).min(initial=math.inf)))
+    at_goal = np.flatnonzero(np.hypot(x - record.goal[0], y - record.goal[1]) <= record.goal_radius_m)
+    return TrialMetrics(
+        success=success,
+        exposure_distance_m=exposure,
+        clearance_m=clearance,
+        goal_reached=at_goal.size > 0,
+        time_to_goal_s=float(record.t[at_goal[0]]) if at_goal.size else None,
+        max_lean_deg=math.degrees(float(np.abs(np.asarray(record.lean, dtype=float)).max(initial=0.0))),
+        max_lateral_accel_mps2=float(np.abs(np.asarray(record.lateral_accel, dtype=float)).max(initial=0.0)),
+        control_hz=record.steps / record.wall_time_s if record.wall_time_s > 0 else math.nan,
+    )
+
+
+def aggregate(metrics: list[TrialMetrics]) -> dict:
+    """Across trials: rates and means, the worst lean, and the median control rate (robust to a slow trial).
+    ``mean_time_to_goal_s`` averages the trials that reached the goal (None if none did)."""
+    if not metrics:
+        raise ValueError("aggregate needs at least one trial")
+    times = [m.time_to_goal_s for m in metrics if m.time_to_goal_s is not None]
+    rates = [m.control_hz for m in metrics if not math.isnan(m.control_hz)]
+    return {
+        "success_rate": statistics.fmean(m.success for m in metrics),
+        "exposure_distance_m": statistics.fmean(m.exposure_distance_m for m in metrics),
+        "clearance_m": statistics.fmean(m.clearance_m for m in metrics),
+        "goal_rate": statistics.fmean(m.goal_reached for m in metrics),
+        "mean_time_to_goal_s": statistics.fmean(times) if times else None,
+        "max_lean_deg": max(m.max_lean_deg for m in metrics),
+        "control_hz": statistics.median(rates) if rates else math.nan,
+        "trials": len(metrics),
+    }

@@ -1,0 +1,439 @@
+"""The bike's front camera: every pixel ray-cast against the world, vectorized in numpy.
+
+Rays meet the ground plane z = 0, dip into pothole bowls (``World`` docstring: depth_m·(1 - r²), solved exactly
+as a ray–paraboloid quadratic) and stop at cones and signs in front of the ground. The ground is coloured by road
+coordinates (asphalt, lane paint, shoulder, grass) with a texture and tree shadows fixed in world coordinates, so
+a world point looks the same from every pose. The depth image is metric z-depth along the optical axis: each
+ray's camera-frame z component is 1, so the ray parameter is the depth. A water-filled pothole shows its water
+surface (z = 0), which is what a camera sees, while ``Hazard.depth_at`` still reports the bowl below.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from clients.sim.world import VERTICAL_KINDS, Hazard, Road, World
+from service.core.camera import CameraMount, Extrinsics, Intrinsics, extrinsics_from_mount, project_points
+
+FAR_M = 250.0
+"""Rays meeting the ground further than this see the sky instead (the horizon haze)."""
+TEXTURE_CELL_M = 0.05
+"""Ground texture resolution; the texture tile repeats every ``TEXTURE_CELL_M · _TILE`` metres."""
+PAINT_HALF_WIDTH_M = 0.06
+_TILE = 1024
+_DASH_M, _GAP_M = 3.0, 9.0
+_GRAVEL_SCALE = 1.7
+"""Gravel speckle is finer than the asphalt grain by this factor."""
+_SKY_HORIZON = np.array([228.0, 214.0, 200.0], dtype=np.float32)
+_SKY_ZENITH = np.array([205.0, 150.0, 95.0], dtype=np.float32)
+_PAINT = np.array([225.0, 228.0, 230.0], dtype=np.float32)
+_SHOULDER = np.array([112.0, 128.0, 140.0], dtype=np.float32)
+_GRASS = np.array([55.0, 112.0, 66.0], dtype=np.float32)
+_CONE = np.array([30.0, 115.0, 250.0], dtype=np.float32)
+_WHITE = np.array([235.0, 235.0, 235.0], dtype=np.float32)
+_SIGN_PANEL = np.array([170.0, 85.0, 25.0], dtype=np.float32)
+_POST = np.array([150.0, 150.0, 150.0], dtype=np.float32)
+_ASPHALT_TINT = np.array([1.02, 1.01, 1.0], dtype=np.float32)
+_GRAVEL_TINT = np.array([0.95, 1.0, 1.05], dtype=np.float32)
+_RIM_BRIGHTNESS = 1.18
+"""A pothole's broken edge is lighter than the asphalt around it."""
+_NOISE_PAD = 64
+"""Sensor noise is a random crop of a precomputed noise field this much larger than the frame."""
+_POST_HALF_M = 0.04
+_PANEL_HALF_THICKNESS_M = 0.02
+
+
+@dataclass(frozen=True)
+class Frame:
+    image: np.ndarray
+    """(H, W, 3) uint8 BGR."""
+    depth: np.ndarray
+    """(H, W) float32 metric z-depth along the optical axis; 0 where the ray meets nothing (sky)."""
+    instances: np.ndarray
+    """(H, W) int16: 0 for no hazard, i + 1 where the pixel sees ``world.hazards[i]``."""
+    extrinsics: Extrinsics
+    intrinsics: Intrinsics
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """How a trial looks. The defaults are a neutral, noise-free look; ``sample`` draws plausible variations."""
+
+    asphalt_tone: float = 120.0
+    """Mean grey level of the asphalt (0..255)."""
+    asphalt_wear: float = 0.5
+    """Strength of the large, world-fixed light and dark patches of worn asphalt (0..1)."""
+    sun_elevation: float = math.radians(45.0)
+    sun_azimuth: float = math.radians(135.0)
+    """World azimuth the sunlight comes from (counter-clockwise from +x); it shades cones and signs."""
+    shadow_strength: float = 0.0
+    """How much tree shadows darken the ground (0..1)."""
+    shadow_cover: float = 0.0
+    """Fraction of the ground in tree shadow."""
+    noise_sigma: float = 0.0
+    """Sensor noise, grey levels."""
+    jpeg_quality: int = 90
+    pothole_tone: float = 0.45
+    """A pothole's brightness as a fraction of the asphalt around it."""
+    puddle_sky_mix: float = 0.75
+    """How much of a water surface's colour is reflected sky rather than the dark bed under it."""
+    gravel_tone: float = 1.0
+    """Gravel brightness relative to the asphalt."""
+    texture_shift_m: tuple[float, float] = field(default=(0.0, 0.0))
+    """Where in the world the texture and shadow pattern starts, so each trial gets its own."""
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> Appearance:
+        return cls(
+            asphalt_tone=float(rng.uniform(95.0, 140.0)),
+            asphalt_wear=float(rng.uniform(0.2, 1.0)),
+            sun_elevation=float(rng.uniform(math.radians(15.0), math.radians(70.0))),
+            sun_azimuth=float(rng.uniform(-math.pi, math.pi)),
+            shadow_strength=float(rng.uniform(0.15, 0.45)),
+            shadow_cover=float(rng.uniform(0.0, 0.3)),
+            noise_sigma=float(rng.uniform(1.0, 4.0)),
+            jpeg_quality=int(rng.integers(60, 96)),
+            pothole_tone=float(rng.uniform(0.35, 0.55)),
+            puddle_sky_mix=float(rng.uniform(0.65, 0.9)),
+            gravel_tone=float(rng.uniform(0.9, 1.15)),
+            texture_shift_m=(float(rng.uniform(0.0, 50.0)), float(rng.uniform(0.0, 50.0))),
+        )
+
+    @property
+    def light(self) -> float:
+        """Overall brightness: ambient sky light plus direct sun that grows with its elevation."""
+        return 0.6 + 0.4 * math.sin(self.sun_elevation)
+
+    def sun_direction(self) -> np.ndarray:
+        """Unit world vector towards the sun."""
+        c = math.cos(self.sun_elevation)
+        return np.array([c * math.cos(self.sun_azimuth), c * math.sin(self.sun_azimuth), math.sin(self.sun_elevation)])
+
+
+@functools.cache
+def _texture_tile() -> np.ndarray:
+    """A periodic (TILE, TILE, 3) float32 texture: fine grain, wear patches, shadow field (the last two ranked to
+    be uniform on [0, 1], so a threshold on them covers a known fraction of the ground)."""
+    rng = np.random.default_rng(20240611)
+    grain = rng.random((_TILE, _TILE), dtype=np.float32)
+    layers = [grain]
+    for sigma_m in (0.8, 1.5):
+        blurred = _periodic_blur(rng.random((_TILE, _TILE), dtype=np.float32), sigma_m / TEXTURE_CELL_M)
+        ranks = np.empty(blurred.size, dtype=np.float32)
+        ranks[np.argsort(blurred, axis=None)] = np.linspace(0.0, 1.0, blurred.size, dtype=np.float32)
+        layers.append(ranks.reshape(blurred.shape))
+    return np.ascontiguousarray(np.stack(layers, axis=-1))
+
+
+def _periodic_blur(image: np.ndarray, sigma: float) -> np.ndarray:
+    pad = int(3 * sigma) + 1
+    padded = np.pad(image, pad, mode="wrap")
+    return cv2.GaussianBlur(padded, (0, 0), sigma)[pad:-pad, pad:-pad]
+
+
+def _nearest_grain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The texture tile's grain at world points, unfiltered: the hard-edged speckle of loose stones."""
+    rows = np.floor(y / TEXTURE_CELL_M).astype(np.int64) % _TILE
+    cols = np.floor(x / TEXTURE_CELL_M).astype(np.int64) % _TILE
+    return _texture_tile()[rows, cols, 0]
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class Renderer:
+    """Renders one camera. Per-pixel rays are computed once here, each frame only rotates them; images are built
+    as planar (3, H, W) float32 channels, which numpy processes several times faster than interleaved pixels."""
+
+    def __init__(self, intrinsics: Intrinsics, mount: CameraMount, size: tuple[int, int] | None = None) -> None:
+        """``size`` is (width, height); by default the one whose centre is the principal point."""
+        width, height = size or (round(2 * intrinsics.cx + 1), round(2 * intrinsics.cy + 1))
+        self.intrinsics, self.mount, self.width, self.height = intrinsics, mount, width, height
+        v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+        self._rays = np.stack(((u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy))
+        self._ray_norm = np.sqrt(1.0 + self._rays[0] ** 2 + self._rays[1] ** 2)
+        self._tile = _texture_tile()
+        self._noise = np.random.default_rng(7).standard_normal((3, height + _NOISE_PAD, width + _NOISE_PAD), np.float32)
+
+    def render(
+        self,
+        world: World,
+        appearance: Appearance,
+        x: float,
+        y: float,
+        yaw: float,
+        lean: float = 0.0,
+        rng: np.random.Generator | None = None,
+        jpeg: bool = False,
+    ) -> Frame:
+        """The frame from a bike at ``(x, y, yaw)`` leaned by ``lean``; sensor noise is drawn from ``rng`` (none
+        without one), and ``jpeg`` round-trips the image through the appearance's JPEG quality."""
+        extrinsics = extrinsics_from_mount(self.mount, x, y, yaw, lean)
+        center = extrinsics.camera_center.astype(np.float32)
+        rotation = extrinsics.rotation.astype(np.float32)
+        # World directions of the camera rays (x, y, 1): R^T applied to each.
+        rays = np.stack(
+            [self._rays[0] * rotation[0, j] + self._rays[1] * rotation[1, j] + rotation[2, j] for j in range(3)]
+        )
+        with np.errstate(divide="ignore"):
+            depth = -center[2] / np.minimum(rays[2], -1e-6)
+        depth *= (rays[2] < -1e-6) & (depth <= FAR_M)  # 0 where the ray sees no ground
+        gx, gy = center[0] + depth * rays[0], center[1] + depth * rays[1]
+        grain, wear, shadow = self._texture(appearance, gx, gy)
+        colour = self._ground_colour(world.road, appearance, gx, gy, depth, grain, wear)
+        instances = np.zeros(depth.shape, dtype=np.int16)
+        windows = self._windows(world.hazards, extrinsics) if world.hazards else []
+        for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
+            if hazard.kind not in VERTICAL_KINDS:
+                _SurfaceWindow(hazard, appearance, center, rays, gx, gy, depth, window).paint(
+                    colour, instances, index + 1
+                )
+        colour *= _light(appearance, shadow)
+        elevation = np.sqrt(np.clip(rays[2] / self._ray_norm, 0.0, 1.0))
+        sky = _SKY_HORIZON[:, None, None] + (_SKY_ZENITH - _SKY_HORIZON)[:, None, None] * elevation
+        colour = sky + (colour - sky) * (depth > 0)
+        for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
+            if hazard.kind in VERTICAL_KINDS:
+                _paint_vertical(hazard, appearance, center, rays, depth, window, colour, instances, index + 1)
+        if rng is not None and appearance.noise_sigma > 0:
+            row, col = rng.integers(0, _NOISE_PAD, 2)
+            colour += appearance.noise_sigma * self._noise[:, row : row + self.height, col : col + self.width]
+        image = np.stack(np.clip(colour, 0.0, 255.0).astype(np.uint8), axis=-1)
+        if jpeg:
+            _, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, appearance.jpeg_quality])
+            image = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
+        return Frame(image, depth, instances, extrinsics, self.intrinsics)
+
+    def _ground_colour(
+        self,
+        road: Road,
+        appearance: Appearance,
+        gx: np.ndarray,
+        gy: np.ndarray,
+        depth: np.ndarray,
+        grain: np.ndarray,
+        wear: np.ndarray,
+    ) -> np.ndarray:
+        """Unlit (3, H, W) colour of the flat ground: textured asphalt, lane paint, shoulders and grass."""
+        # Fade the fine grain once a pixel covers more than a texture cell, so distant asphalt does not sparkle.
+        detail = np.minimum(TEXTURE_CELL_M * self.intrinsics.fy * self.mount.height / (depth * depth + 1e-6), 1.0)
+        grey = appearance.asphalt_tone * (
+            1.0 + 0.12 * appearance.asphalt_wear * (2.0 * wear - 1.0) + 0.14 * detail * (grain - 0.5)
+        )
+        s, offset = road.to_road(gx, gy)
+        from_right = offset - road.right_edge_m
+        beyond = np.maximum(-from_right, from_right - road.width_m)
+        on_verge = beyond >= road.shoulder_m
+        off_road = beyond > 0
+        roughness = 0.85 + 0.3 * grain
+        paint = _paint_cover(road, s, from_right, depth / self.intrinsics.fx)
+        channels = []
+        for channel in range(3):
+            verge = _SHOULDER[channel] + (_GRASS[channel] - _SHOULDER[channel]) * on_verge
+            ground = grey * _ASPHALT_TINT[channel]
+            ground += (verge * roughness - ground) * off_road
+            channels.append(ground + (_PAINT[channel] - ground) * paint)
+        return np.stack(channels)
+
+    def _texture(self, appearance: Appearance, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Grain, wear and shadow fields sampled (bilinear, wrapping) at world points."""
+        shift_x, shift_y = appearance.texture_shift_m
+        map_x = _wrap((gx + shift_x) / TEXTURE_CELL_M, _TILE)
+        map_y = _wrap((gy + shift_y) / TEXTURE_CELL_M, _TILE)
+        return tuple(cv2.split(cv2.remap(self._tile, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)))
+
+    def _windows(self, hazards: tuple[Hazard, ...], extrinsics: Extrinsics) -> list[tuple[slice, slice]]:
+        """Per hazard, the pixel rectangle that can see it: its bounding box projected, or the whole frame when
+        part of the box is behind the camera."""
+        corners = [
+            [hazard.x + dx, hazard.y + dy, z]
+            for hazard in hazards
+            for reach in (1.3 * max(hazard.semi_x, hazard.semi_y),)
+            for dx in (-reach, reach)
+            for dy in (-reach, reach)
+            for z in (-hazard.depth_m, hazard.height_m)
+        ]
+        k, t_cw = self.intrinsics.tensor(dtype=torch.float64), extrinsics.tensor(dtype=torch.float64)
+        projection = project_points(torch.tensor(corners, dtype=torch.float64).reshape(-1, 8, 3), k, t_cw)
+        windows = []
+        for uv, valid in zip(projection.uv.numpy(), projection.valid.numpy()):
+            if not valid.all():
+                windows.append((slice(None), slice(None)))
+                continue
+            u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, 0, [self.width, self.height])
+            u1, v1 = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, 0, [self.width, self.height])
+            windows.append((slice(v0, v1), slice(u0, u1)))
+        return windows
+
+
+def _wrap(values: np.ndarray, period: float) -> np.ndarray:
+    """``values`` modulo ``period`` (np.mod is several times slower on float32 frames)."""
+    return (values - np.floor(values / period) * period).astype(np.float32)
+
+
+def _light(appearance: Appearance, shadow: np.ndarray) -> np.ndarray:
+    """Brightness of the ground: the sun's light, dimmed with soft edges where the world-fixed ``shadow`` field
+    falls below the appearance's shadow cover."""
+    inside = _smoothstep((appearance.shadow_cover - shadow) / 0.03 + 0.5)
+    return appearance.light * (1.0 - appearance.shadow_strength * inside)
+
+
+def _paint_cover(road: Road, s: np.ndarray, from_right: np.ndarray, pixel_m: np.ndarray) -> np.ndarray:
+    """How much of each pixel is lane paint: solid edge lines just inside the road's edges and dashed lines
+    between lanes, antialiased by the pixel's lateral footprint ``pixel_m``."""
+    width, lane = road.width_m, road.lane_width_m
+    edge_inset = 0.1 + PAINT_HALF_WIDTH_M
+    to_edge = np.minimum(np.abs(from_right - edge_inset), np.abs(from_right - (width - edge_inset)))
+    lane_phase = _wrap(from_right, lane)
+    to_divider = np.minimum(lane_phase, lane - lane_phase)
+    dashed = (from_right > lane / 2) & (from_right < width - lane / 2) & (_wrap(s, _DASH_M + _GAP_M) < _DASH_M)
+    distance = np.minimum(to_edge, to_divider + 1e3 * ~dashed)
+    return np.clip((PAINT_HALF_WIDTH_M - distance) / (pixel_m + 1e-4) + 0.5, 0.0, 1.0)
+
+
+@dataclass
+class _SurfaceWindow:
+    """A pothole, puddle or gravel patch within the pixel window that can see it."""
+
+    hazard: Hazard
+    appearance: Appearance
+    center: np.ndarray
+    rays: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    depth: np.ndarray
+    window: tuple[slice, slice]
+
+    def paint(self, colour: np.ndarray, instances: np.ndarray, instance: int) -> None:
+        """Draw the hazard into ``colour`` (unlit), ``self.depth`` and ``instances``, inside the window."""
+        hazard, appearance, window = self.hazard, self.appearance, self.window
+        depth = self.depth[window]
+        radius2 = hazard.radius2(self.gx[window], self.gy[window])
+        inside = (depth > 0) & (radius2 < 1.0)
+        patch = colour[(slice(None), *window)]
+        local_tone = patch.mean(axis=0)
+        if hazard.kind == "pothole":
+            patch *= np.where((depth > 0) & (radius2 >= 1.0) & (radius2 < 1.3), _RIM_BRIGHTNESS, 1.0)
+        if hazard.kind == "pothole" and not hazard.water_filled and hazard.depth_m > 0:
+            bottom = self._bowl_hit(inside)
+            depth[inside] = bottom
+            dip = -(self.center[2] + bottom * self.rays[2][window][inside]) / hazard.depth_m
+            surface = np.broadcast_to(local_tone[inside] * appearance.pothole_tone * (1.0 - 0.3 * dip), (3, len(dip)))
+        elif hazard.kind == "gravel":
+            speckle = _nearest_grain(self.gx[window][inside] * _GRAVEL_SCALE, self.gy[window][inside] * _GRAVEL_SCALE)
+            stones = local_tone[inside] * appearance.gravel_tone * (0.7 + 0.6 * speckle)
+            surface = stones * _GRAVEL_TINT[:, None]
+        else:  # a puddle, or a pothole under water: a smooth surface reflecting the sky over a dark bed
+            mix = appearance.puddle_sky_mix
+            surface = mix * _SKY_HORIZON[:, None] / appearance.light + (1.0 - mix) * 0.5 * local_tone[inside]
+        patch[:, inside] = surface
+        instances[window][inside] = instance
+
+    def _bowl_hit(self, inside: np.ndarray) -> np.ndarray:
+        """Ray parameters where rays entering the bowl meet its surface z = -D·(1 - q(x, y)), q the elliptic
+        radius²: along the ray q is quadratic and z linear, so the hit is the larger root of a quadratic."""
+        hazard = self.hazard
+        rx, ry, rz = (self.rays[axis][self.window][inside].astype(np.float64) for axis in range(3))
+        c, s = math.cos(hazard.yaw), math.sin(hazard.yaw)
+        ox, oy = float(self.center[0]) - hazard.x, float(self.center[1]) - hazard.y
+        u0, v0 = (c * ox + s * oy) / hazard.semi_x, (-s * ox + c * oy) / hazard.semi_y
+        du, dv = (c * rx + s * ry) / hazard.semi_x, (-s * rx + c * ry) / hazard.semi_y
+        bowl = hazard.depth_m
+        a = bowl * (du * du + dv * dv)
+        b = bowl * 2.0 * (u0 * du + v0 * dv) - rz
+        constant = -(float(self.center[2]) + bowl * (1.0 - u0 * u0 - v0 * v0))
+        root = np.sqrt(np.maximum(b * b - 4.0 * a * constant, 0.0))
+        return ((-b + root) / (2.0 * a)).astype(np.float32)
+
+
+def _paint_vertical(
+    hazard: Hazard,
+    appearance: Appearance,
+    center: np.ndarray,
+    rays: np.ndarray,
+    depth: np.ndarray,
+    window: tuple[slice, slice],
+    colour: np.ndarray,
+    instances: np.ndarray,
+    instance: int,
+) -> None:
+    """Draw a cone or sign where it is nearer than what the rays already see (lit by the sun, not shadowed)."""
+    rx, ry, rz = (rays[axis][window].astype(np.float64) for axis in range(3))
+    c, s = math.cos(hazard.yaw), math.sin(hazard.yaw)
+    ox, oy = float(center[0]) - hazard.x, float(center[1]) - hazard.y
+    origin = np.array([c * ox + s * oy, -s * ox + c * oy, float(center[2])])
+    local_rays = np.stack((c * rx + s * ry, -s * rx + c * ry, rz), axis=-1)
+    hit_t, normal, albedo = (_cone_hit if hazard.kind == "cone" else _sign_hit)(hazard, origin, local_rays)
+    seen = depth[window]
+    nearer = np.isfinite(hit_t) & ((seen == 0) | (hit_t < seen))
+    world_normal = np.stack(
+        (c * normal[..., 0] - s * normal[..., 1], s * normal[..., 0] + c * normal[..., 1], normal[..., 2]), axis=-1
+    )
+    shade = appearance.light * (0.65 + 0.35 * np.clip(world_normal @ appearance.sun_direction(), 0.0, 1.0))
+    colour[:, *window][:, nearer] = (albedo[nearer] * shade[nearer][:, None]).T
+    seen[nearer] = hit_t[nearer]
+    instances[window][nearer] = instance
+
+
+def _cone_hit(hazard: Hazard, origin: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First hit of rays on a cone of base radius semi_x and apex height height_m standing at the origin:
+    horizontal distance = k·(height - z), k = radius / height, squared into a quadratic in the ray parameter."""
+    height, k = hazard.height_m, hazard.semi_x / hazard.height_m
+    dx, dy, dz = rays[..., 0], rays[..., 1], rays[..., 2]
+    ox, oy, oz = origin[0], origin[1], height - origin[2]
+    a = dx * dx + dy * dy - k * k * dz * dz
+    b = 2.0 * (ox * dx + oy * dy + k * k * oz * dz)
+    constant = ox * ox + oy * oy - k * k * oz * oz
+    disc = b * b - 4.0 * a * constant
+    root = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        candidates = np.stack(((-b - root) / (2.0 * a), (-b + root) / (2.0 * a)))
+    z = origin[2] + candidates * dz
+    valid = (disc >= 0) & (candidates > 0) & (z >= 0.0) & (z <= height)
+    hit_t = np.where(valid, candidates, np.inf).min(axis=0)
+    along = np.where(np.isfinite(hit_t), hit_t, 0.0)
+    hx, hy, hz = origin[0] + along * dx, origin[1] + along * dy, origin[2] + along * dz
+    radial = np.sqrt(hx * hx + hy * hy) + 1e-9
+    normal = np.stack((hx / radial, hy / radial, np.full_like(hx, k)), axis=-1) / math.sqrt(1.0 + k * k)
+    band = (hz > 0.4 * height) & (hz < 0.6 * height)
+    return hit_t, normal, np.where(band[..., None], _WHITE, _CONE)
+
+
+def _sign_hit(hazard: Hazard, origin: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First hit of rays on a sign: a post up to height_m carrying a square panel of side 2·semi_y at its top,
+    facing along the hazard's x."""
+    top, half = hazard.height_m, hazard.semi_y
+    post_t, post_normal = _box_hit(origin, rays, (-_POST_HALF_M, -_POST_HALF_M, 0.0), (_POST_HALF_M, _POST_HALF_M, top))
+    panel_low = (-_PANEL_HALF_THICKNESS_M - _POST_HALF_M, -half, max(top - 2 * half, 0.0))
+    panel_t, panel_normal = _box_hit(origin, rays, panel_low, (-_POST_HALF_M, half, top))
+    on_panel = panel_t <= post_t
+    hit_t = np.minimum(panel_t, post_t)
+    along = np.where(np.isfinite(hit_t), hit_t, 0.0)
+    hy, hz = origin[1] + along * rays[..., 1], origin[2] + along * rays[..., 2]
+    border = (np.abs(hy) > 0.85 * half) | (np.abs(hz - (top - half)) > 0.85 * half)
+    panel_colour = np.where(border[..., None], _WHITE, _SIGN_PANEL)
+    normal = np.where(on_panel[..., None], panel_normal, post_normal)
+    return hit_t, normal, np.where(on_panel[..., None], panel_colour, _POST)
+
+
+def _box_hit(
+    origin: np.ndarray, rays: np.ndarray, low: tuple[float, ...], high: tuple[float, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Slab test against an axis-aligned box: entry ray parameter (inf on a miss) and the entered face's normal."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (np.asarray(low) - origin) / rays
+        t2 = (np.asarray(high) - origin) / rays
+    near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+    t_near, t_far = np.nanmax(near, axis=-1), np.nanmin(far, axis=-1)
+    hit = (t_near <= t_far) & (t_near > 0)
+    axis = np.nanargmax(near, axis=-1)
+    normal = -np.sign(rays) * (np.arange(3) == axis[..., None])
+    return np.where(hit, t_near, np.inf), normal

@@ -1,0 +1,74 @@
+"""``aras sim``: trials of one scenario with one method, closed loop against a service (started here if no URL)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+
+import httpx
+
+from clients.sim.loop import ClosedLoop, LoopSettings, Method
+from clients.sim.metrics import aggregate
+from clients.sim.scenario import load_scenario
+
+
+@contextlib.contextmanager
+def service_url(url: str | None) -> Iterator[str]:
+    """The given service, or one started in this process on the embedded defaults for the run's duration."""
+    if url is not None:
+        yield url.rstrip("/")
+        return
+    from service.app import create_app
+    from service.runtime import tune_allocator
+    from service.server import serving_in_thread
+    from service.settings import Settings
+
+    tune_allocator()
+    with serving_in_thread(create_app(Settings())) as local:
+        yield local
+
+
+def run_sim(
+    scenario_path: str | Path,
+    method: Method,
+    trials: int | None = None,
+    seed: int | None = None,
+    url: str | None = None,
+    settings: LoopSettings = LoopSettings(),
+    progress: bool = False,
+) -> dict[str, object]:
+    scenario = load_scenario(scenario_path)
+    if seed is not None:
+        scenario = scenario.model_copy(update={"seed": seed})
+    count = trials if trials is not None else scenario.trials
+    results = []
+    with service_url(url) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+        loop = ClosedLoop(client, settings)
+        for index in range(count):
+            results.append(loop.run(scenario, index, method))
+            if progress:
+                print(f"\r{scenario.name} {method}: trial {index + 1}/{count}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return {
+        "scenario": scenario.name,
+        "method": method,
+        "seed": scenario.seed,
+        **aggregate(results),
+        "trials_detail": [asdict(result) for result in results],
+    }
+
+
+def print_summary(report: dict[str, object], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(report))
+        return
+    print(
+        f"{report['scenario']} · {report['method']}: success {float(report['success_rate']):.0%} over "
+        f"{report['trials']} trials, exposure {float(report['exposure_distance_m']):.2f} m, clearance "
+        f"{float(report['clearance_m']):.2f} m, {float(report['control_hz']):.1f} steps/s"
+    )

@@ -1,0 +1,36 @@
+"""A short closed loop against a real local service: render → /riskmap → /plan → rider → bike, to the goal."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from clients.sim.loop import LoopSettings
+from clients.sim.run import run_sim
+
+SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
+
+
+@pytest.fixture(scope="module")
+def short_scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Paper scenario 1 cut short: the pothole 15 m ahead, the goal at 25 m."""
+    scenario = json.loads((SCENARIOS / "paper-1-small-pothole-in-lane.json").read_text())
+    scenario["name"] = "short-paper-1"
+    scenario["goal"]["s_m"] = 25.0
+    scenario["hazards"][0]["s_m"] = 15.0
+    path = tmp_path_factory.mktemp("scenarios") / "short.json"
+    path.write_text(json.dumps(scenario))
+    return path
+
+
+@pytest.mark.parametrize("method", ["dwa", "full"])
+def test_a_short_closed_loop_reaches_its_goal(short_scenario: Path, method: str):
+    report = run_sim(short_scenario, method, trials=1, settings=LoopSettings(max_time_s=8.0))
+    assert report["trials"] == 1 and report["method"] == method
+    assert report["goal_rate"] == 1.0
+    (trial,) = report["trials_detail"]
+    assert trial["goal_reached"] and 2.0 < trial["time_to_goal_s"] < 6.0
+    assert 0.0 <= trial["exposure_distance_m"] < 3.0  # it rode past the pothole
+    assert trial["control_hz"] > 0 and trial["max_lean_deg"] < 45.0
