@@ -187,8 +187,12 @@ class Renderer:
             depth = -center[2] / np.minimum(rays[2], -1e-6)
         depth *= (rays[2] < -1e-6) & (depth <= FAR_M)  # 0 where the ray sees no ground
         gx, gy = center[0] + depth * rays[0], center[1] + depth * rays[1]
-        grain, wear, shadow = self._texture(appearance, gx, gy)
-        colour = self._ground_colour(world.road, appearance, gx, gy, depth, grain, wear)
+        # The ground is textured only from the first row that sees it: the rows above are all sky.
+        seen = np.flatnonzero((depth > 0).any(axis=1))
+        band = slice(int(seen[0]) if seen.size else self.height, None)
+        grain, wear, shadow = self._texture(appearance, gx[band], gy[band])
+        colour = np.zeros((3, self.height, self.width), dtype=np.float32)
+        colour[:, band] = self._ground_colour(world.road, appearance, gx[band], gy[band], depth[band], grain, wear)
         instances = np.zeros(depth.shape, dtype=np.int16)
         windows = self._windows(world.hazards, extrinsics) if world.hazards else []
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
@@ -196,7 +200,7 @@ class Renderer:
                 _SurfaceWindow(hazard, appearance, center, rays, gx, gy, depth, window).paint(
                     colour, instances, index + 1
                 )
-        colour *= _light(appearance, shadow)
+        colour[:, band] *= _light(appearance, shadow)
         elevation = np.sqrt(np.clip(rays[2] / self._ray_norm, 0.0, 1.0))
         sky = _SKY_HORIZON[:, None, None] + (_SKY_ZENITH - _SKY_HORIZON)[:, None, None] * elevation
         colour = sky + (colour - sky) * (depth > 0)
