@@ -1,4 +1,5 @@
-"""The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``sim``, ``bench planner`` and ``bench http``."""
+"""The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``sim``, ``eval``, ``bench planner`` and
+``bench http``."""
 
 from __future__ import annotations
 
@@ -21,6 +22,11 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, help="default: the scenario's own seed")
     sim.add_argument("--url", help="a running service; default: start one on the embedded defaults")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluation = commands.add_parser("eval", help="the paper's three scenarios x three methods, like its Table I")
+    evaluation.add_argument("--trials", type=int, help="per scenario and method; default: each scenario's own")
+    evaluation.add_argument("--url", help="a running service; default: start one on the embedded defaults")
+    evaluation.add_argument("--out", default="eval-output", help="folder for results.json and the figures")
+    evaluation.add_argument("--json", action="store_true", help="print one JSON object")
     spec = commands.add_parser("openapi", help="write the service's OpenAPI document")
     spec.add_argument("--out", default="openapi/openapi.json", help="path, or - for stdout")
     bench = commands.add_parser("bench", help="benchmarks that print figures")
@@ -50,6 +56,29 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         report = run_sim(args.scenario, args.method, args.trials, args.seed, args.url, progress=not args.json)
         print_summary(report, args.json)
+        return 0
+    if args.command == "eval":
+        from pathlib import Path
+
+        from clients.sim.evaluate import run_eval, table, write_results
+
+        report = run_eval(trials=args.trials, url=args.url, progress=not args.json)
+        written = write_results(report, Path(args.out))
+        if args.json:
+            print(
+                json.dumps(
+                    {
+                        "entries": [
+                            {k: v for k, v in e.items() if k not in ("paths", "trials_detail")}
+                            for e in report["entries"]
+                        ],
+                        "written": [str(p) for p in written],
+                    }
+                )
+            )
+        else:
+            print(table(report))
+            print("wrote " + ", ".join(str(p) for p in written))
         return 0
     if args.command == "openapi":
         from service.server import write_openapi

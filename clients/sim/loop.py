@@ -40,6 +40,12 @@ class LoopSettings:
     """The planner's v_max; None keeps the trial's start speed as the speed the rider wants."""
 
 
+@dataclass(frozen=True)
+class TrialOutcome:
+    metrics: TrialMetrics
+    record: TrialRecord
+
+
 def _number(value: float) -> str:
     """A form field's text for a number (numpy scalars print as ``np.float64(...)`` otherwise)."""
     return repr(float(value))
@@ -92,7 +98,7 @@ class ClosedLoop:
         answer = response.json()
         return answer["a"], answer["delta_dot"]
 
-    def run(self, scenario: Scenario, trial_index: int, method: Method, run_id: str = "sim") -> TrialMetrics:
+    def run(self, scenario: Scenario, trial_index: int, method: Method, run_id: str = "sim") -> TrialOutcome:
         trial: Trial = scenario.trial(trial_index)
         settings = self.settings
         rng = np.random.default_rng([scenario.seed, trial_index, 1])
@@ -143,4 +149,4 @@ class ClosedLoop:
             wall_time_s=wall,
             steps=len(rows),
         )
-        return trial_metrics(record, params)
+        return TrialOutcome(trial_metrics(record, params), record)

@@ -45,21 +45,23 @@ def run_sim(
     if seed is not None:
         scenario = scenario.model_copy(update={"seed": seed})
     count = trials if trials is not None else scenario.trials
-    results = []
+    outcomes = []
     with service_url(url) as base, httpx.Client(base_url=base, timeout=60.0) as client:
         loop = ClosedLoop(client, settings)
         for index in range(count):
-            results.append(loop.run(scenario, index, method))
+            outcomes.append(loop.run(scenario, index, method))
             if progress:
                 print(f"\r{scenario.name} {method}: trial {index + 1}/{count}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
     return {
         "scenario": scenario.name,
+        "path": str(scenario_path),
         "method": method,
         "seed": scenario.seed,
-        **aggregate(results),
-        "trials_detail": [asdict(result) for result in results],
+        **aggregate([outcome.metrics for outcome in outcomes]),
+        "trials_detail": [asdict(outcome.metrics) for outcome in outcomes],
+        "paths": [{"x": outcome.record.x, "y": outcome.record.y} for outcome in outcomes],
     }
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import pytest
 
+from clients.sim.evaluate import run_eval, table, write_results
 from clients.sim.loop import LoopSettings
 from clients.sim.run import run_sim
 
@@ -34,3 +36,17 @@ def test_a_short_closed_loop_reaches_its_goal(short_scenario: Path, method: str)
     assert trial["goal_reached"] and 2.0 < trial["time_to_goal_s"] < 6.0
     assert 0.0 <= trial["exposure_distance_m"] < 3.0  # it rode past the pothole
     assert trial["control_hz"] > 0 and trial["max_lean_deg"] < 45.0
+
+
+def test_eval_writes_a_table_i_shaped_table_results_and_figures(short_scenario: Path, tmp_path: Path):
+    report = run_eval([short_scenario], ["dwa", "full"], trials=1, settings=LoopSettings(max_time_s=8.0))
+    assert [(e["scenario"], e["method"]) for e in report["entries"]] == [
+        ("short-paper-1", "dwa"),
+        ("short-paper-1", "full"),
+    ]
+    text = table(report)
+    assert text.count("success_rate") == 2 and text.count("exposure_distance_m") == 2
+    written = write_results(report, tmp_path)
+    assert json.loads(written[0].read_text())["entries"][1]["method"] == "full"
+    figure = cv2.imread(str(written[1]))
+    assert figure is not None and figure.shape[1] > figure.shape[0]  # the road runs left to right

@@ -1,0 +1,115 @@
+"""``aras eval``: the paper's three scenarios × three methods, a table shaped like its Table I, results JSON and
+trajectory figures (like its Fig. 6)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from clients.sim.loop import METHODS, LoopSettings, Method
+from clients.sim.run import run_sim, service_url
+from clients.sim.scenario import Scenario, load_scenario
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+PAPER_SCENARIOS = (
+    SCENARIO_DIR / "paper-1-small-pothole-in-lane.json",
+    SCENARIO_DIR / "paper-2-large-pothole-road-centre.json",
+    SCENARIO_DIR / "paper-3-large-pothole-with-cone.json",
+)
+PAPER_TABLE_I = {
+    "success_rate": {"dwa": (None, None, None), "no-vlm": (0.74, 0.62, 0.52), "full": (0.78, 0.70, 0.68)},
+    "exposure_distance_m": {"dwa": (0.22, 0.33, 0.19), "no-vlm": (0.31, 0.39, 0.35), "full": (0.32, 0.45, 0.38)},
+}
+"""The paper's Table I (CARLA, 50 trials each); its DWA success rates are not given."""
+
+
+def run_eval(
+    scenarios: Sequence[str | Path] = PAPER_SCENARIOS,
+    methods: Sequence[Method] = METHODS,
+    trials: int | None = None,
+    url: str | None = None,
+    settings: LoopSettings = LoopSettings(),
+    progress: bool = False,
+) -> dict[str, object]:
+    """Every (scenario, method) pair against one service (started here unless ``url``)."""
+    entries = []
+    with service_url(url) as base:
+        for path in scenarios:
+            for method in methods:
+                entries.append(run_sim(path, method, trials, url=base, settings=settings, progress=progress))
+    return {"entries": entries, "paper_table_i": PAPER_TABLE_I}
+
+
+def _cell(value: float | None, percent: bool) -> str:
+    if value is None:
+        return "  -  "
+    return f"{value:.0%}" if percent else f"{value:.2f}"
+
+
+def table(report: dict[str, object]) -> str:
+    """Table I's layout: a block per metric, a row per method, ours and the paper's per scenario."""
+    entries: list[dict[str, object]] = report["entries"]  # type: ignore[assignment]
+    scenarios = list(dict.fromkeys(str(e["scenario"]) for e in entries))
+    methods = list(dict.fromkeys(str(e["method"]) for e in entries))
+    by_key = {(str(e["scenario"]), str(e["method"])): e for e in entries}
+    header = "".join(f"{'ours / paper · ' + str(index + 1):>22}" for index in range(len(scenarios)))
+    lines = [f"{'metric':<22}{'method':<8}{header}"]
+    for metric, percent in (("success_rate", True), ("exposure_distance_m", False), ("clearance_m", False)):
+        for method in methods:
+            paper = PAPER_TABLE_I.get(metric, {}).get(method, (None,) * len(scenarios))
+            cells = []
+            for index, scenario in enumerate(scenarios):
+                ours = float(by_key[(scenario, method)][metric])  # type: ignore[arg-type]
+                theirs = paper[index] if index < len(paper) and scenario.startswith("paper-") else None
+                cells.append(f"{_cell(ours, percent) + ' / ' + _cell(theirs, percent):>22}")
+            lines.append(f"{metric:<22}{method:<8}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def trajectory_figure(scenario: Scenario, entries: Sequence[dict[str, object]], path: Path, scale: int = 12) -> Path:
+    """Every trial's path over the road, one colour per method, hazards drawn where they were (trial 0's draw)."""
+    trial = scenario.trial(0)
+    road = trial.world.road
+    s = np.linspace(0.0, road.length_m, 400)
+    width_px = int(road.length_m * scale) + 40
+    lateral = (road.right_edge_m - road.shoulder_m, road.left_edge_m + road.shoulder_m)
+    height_px = int((lateral[1] - lateral[0]) * scale * 3) + 40
+    image = np.full((height_px, width_px, 3), 235, np.uint8)
+
+    def pixel(s_m: np.ndarray, offset_m: np.ndarray) -> np.ndarray:
+        """Along the road to the right, left of the road up; lateral distances drawn 3× to be readable."""
+        return np.stack((20 + s_m * scale, 20 + (lateral[1] - offset_m) * scale * 3), axis=-1).astype(np.int32)
+
+    for offset, colour in ((road.right_edge_m, (60, 60, 60)), (road.left_edge_m, (60, 60, 60))):
+        cv2.polylines(image, [pixel(s, np.full_like(s, offset))], False, colour, 2)
+    for hazard in trial.world.hazards:
+        hs, ho = road.to_road(np.array([hazard.x]), np.array([hazard.y]))
+        center = tuple(int(v) for v in pixel(hs, ho)[0])
+        axes = (max(1, int(hazard.semi_x * scale)), max(1, int(hazard.semi_y * scale * 3)))
+        cv2.ellipse(image, center, axes, 0, 0, 360, (40, 40, 160), -1)
+    colours = {"dwa": (200, 120, 0), "no-vlm": (0, 160, 0), "full": (0, 0, 220)}
+    for entry in entries:
+        for detail in entry.get("paths", []):  # type: ignore[union-attr]
+            xs, ys = np.asarray(detail["x"]), np.asarray(detail["y"])
+            ps, po = road.to_road(xs, ys)
+            cv2.polylines(image, [pixel(ps, po)], False, colours.get(str(entry["method"]), (0, 0, 0)), 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), image)
+    return path
+
+
+def write_results(report: dict[str, object], out_dir: Path) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = out_dir / "results.json"
+    results.write_text(json.dumps(report, indent=2))
+    written = [results]
+    entries: list[dict[str, object]] = report["entries"]  # type: ignore[assignment]
+    for name in dict.fromkeys(str(e["scenario"]) for e in entries):
+        scenario = load_scenario(next(Path(str(e["path"])) for e in entries if e["scenario"] == name))
+        figure = out_dir / f"trajectories-{name}.png"
+        written.append(trajectory_figure(scenario, [e for e in entries if e["scenario"] == name], figure))
+    return written
