@@ -56,3 +56,9 @@ def new_metrics() -> Metrics:
         worker_restarts=Counter("aras_worker_restarts", "Workers restarted after dying", ["worker"], registry=registry),
         workers_alive=Gauge("aras_workers_alive", "Workers alive and loaded", registry=registry),
     )
+
+
+def cache_counters(metrics: Metrics | None, cache: str) -> tuple[Counter, Counter]:
+    """The hit and miss counters of one cache; a private registry counts them when nobody exports metrics."""
+    events = (metrics or new_metrics()).cache_events
+    return events.labels(cache=cache, result="hit"), events.labels(cache=cache, result="miss")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.cache.stores import Store
-from service.observability import Metrics, new_metrics
+from service.observability import Metrics, cache_counters
 
 _ID = re.compile(r"[0-9a-f]{32}")
 _HEADER_LENGTH = struct.Struct(">I")
@@ -83,9 +83,7 @@ class RiskMapStore:
     def __init__(self, store: Store, ttl_s: float, metrics: Metrics | None = None) -> None:
         self._store = store
         self._ttl_s = ttl_s
-        counters = (metrics or new_metrics()).cache_events  # a private registry when nobody exports metrics
-        self._hits = counters.labels(cache="riskmap", result="hit")
-        self._misses = counters.labels(cache="riskmap", result="miss")
+        self._hits, self._misses = cache_counters(metrics, "riskmap")
 
     async def put(self, record: StoredRiskMap) -> str:
         """Store record for ttl_s and return its new id (32 lowercase hex digits, unguessable)."""

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from service.cache.keys import HASH_BITS, bucket, hamming, scene_key
 from service.cache.stores import Store
-from service.observability import Metrics, new_metrics
+from service.observability import Metrics, cache_counters
 
 
 @dataclass(frozen=True)
@@ -29,9 +29,7 @@ class SceneCache:
     def __init__(self, store: Store, settings: CacheSettings, metrics: Metrics | None = None) -> None:
         self._store = store
         self._settings = settings
-        counters = (metrics or new_metrics()).cache_events  # a private registry when nobody exports metrics
-        self._hits = counters.labels(cache="scene", result="hit")
-        self._misses = counters.labels(cache="scene", result="miss")
+        self._hits, self._misses = cache_counters(metrics, "scene")
         self._in_flight: dict[str, asyncio.Task[bytes]] = {}
 
     async def key_for(
