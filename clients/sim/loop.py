@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -135,7 +136,11 @@ def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str) -> 
     }
 
 
-def riskmap_files(frame: Frame, jpeg_quality: int) -> dict[str, tuple[str, bytes, str]]:
+Uploads = dict[str, tuple[str, bytes, str]]
+"""Multipart files for httpx: field name → (file name, content, media type)."""
+
+
+def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
     """The /riskmap uploads: the frame as JPEG and its depth as a 16-bit millimetre PNG."""
     return {
         "image": ("frame.jpg", encode_jpeg(frame.image, jpeg_quality), "image/jpeg"),
@@ -185,12 +190,10 @@ class ClosedLoop:
         self.on_step = on_step
 
     def _riskmap(
-        self, frame: Frame, state: BikeState, method: Method, jpeg_quality: int, scene_id: str
+        self, uploads: Uploads, frame: Frame, state: BikeState, method: Method, scene_id: str
     ) -> dict[str, Any]:
         mode = "no-vlm" if method == "no-vlm" else "full"
-        response = self.client.post(
-            "/riskmap", files=riskmap_files(frame, jpeg_quality), data=riskmap_fields(frame, state, mode, scene_id)
-        )
+        response = self.client.post("/riskmap", files=uploads, data=riskmap_fields(frame, state, mode, scene_id))
         response.raise_for_status()
         return response.json()
 
@@ -208,8 +211,18 @@ class ClosedLoop:
     def drive(self, environment: Environment, method: Method, rider: Rider, scene_prefix: str) -> TrialOutcome:
         """One trial in ``environment`` until the goal or the time limit; ``scene_prefix`` names its scenes."""
         settings = self.settings
-        state = environment.state()
-        desired = settings.desired_speed_mps or max(state.v, 1.0)
+        desired = settings.desired_speed_mps or max(environment.state().v, 1.0)
+
+        def maps_at(step: int) -> bool:
+            return method != "dwa" and step % settings.riskmap_every == 0
+
+        def observation(state: BikeState, step: int) -> tuple[BikeState, Frame, Uploads | None]:
+            frame = environment.observe()
+            return state, frame, riskmap_files(frame, environment.jpeg_quality) if maps_at(step) else None
+
+        def advance(applied: tuple[float, float], step: int) -> tuple[BikeState, Frame, Uploads | None]:
+            return observation(environment.step(*applied, settings.dt_s), step)
+
         rows: list[tuple[float, ...]] = []
         riskmap: dict[str, Any] | None = None
         riskmap_id: str | None = None
@@ -217,30 +230,44 @@ class ClosedLoop:
         steer_rate: float | None = None
         steps = math.ceil(settings.max_time_s / settings.dt_s)
         started = time.perf_counter()
-        for step in range(steps):
-            t = step * settings.dt_s
-            frame = environment.observe()
-            if method != "dwa" and step % settings.riskmap_every == 0:
-                scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
-                riskmap = self._riskmap(frame, state, method, environment.jpeg_quality, scene_id)
-                riskmap_id, map_frame = riskmap["riskmap_id"], frame
-            # /plan samples the map in the camera of the frame the map was made from.
-            planned_in = map_frame or frame
-            body = plan_body(state, environment.goal, planned_in, riskmap_id, desired, steer_rate)
-            answer = self._plan(body)
-            accel, steer_rate = answer["a"], answer["delta_dot"]
-            if self.on_step is not None:
-                self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
-            rider.recommend(t, accel, steer_rate)
-            applied_accel, applied_rate = rider.apply(t)
-            previous_yaw = state.yaw
-            state = environment.step(applied_accel, applied_rate, settings.dt_s)
-            yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
-            rows.append(
-                (t + settings.dt_s, state.x, state.y, state.yaw, state.v, state.lean, state.steer, state.v * yaw_rate)
-            )
-            if math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M:
-                break
+        state, frame, uploads = observation(environment.state(), 0)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-environment") as ahead:
+            for step in range(steps):
+                t = step * settings.dt_s
+                # A rider acts on a recommendation only after the reaction delay, so the next state and its frame
+                # do not depend on this step's plan: they are made on another thread while the service works.
+                # The random draws keep their order (the rider's, the bike's, the camera's), so results do not
+                # change with the overlap.
+                upcoming = ahead.submit(advance, rider.apply(t), step + 1) if rider.lags else None
+                if uploads is not None:
+                    scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
+                    riskmap = self._riskmap(uploads, frame, state, method, scene_id)
+                    riskmap_id, map_frame = riskmap["riskmap_id"], frame
+                # /plan samples the map in the camera of the frame the map was made from.
+                planned_in = map_frame or frame
+                body = plan_body(state, environment.goal, planned_in, riskmap_id, desired, steer_rate)
+                answer = self._plan(body)
+                accel, steer_rate = answer["a"], answer["delta_dot"]
+                if self.on_step is not None:
+                    self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
+                rider.recommend(t, accel, steer_rate)
+                previous_yaw = state.yaw
+                state, frame, uploads = upcoming.result() if upcoming else advance(rider.apply(t), step + 1)
+                yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
+                rows.append(
+                    (
+                        t + settings.dt_s,
+                        state.x,
+                        state.y,
+                        state.yaw,
+                        state.v,
+                        state.lean,
+                        state.steer,
+                        state.v * yaw_rate,
+                    )
+                )
+                if math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M:
+                    break
         wall = time.perf_counter() - started
         columns = list(zip(*rows))
         record = TrialRecord(

@@ -196,7 +196,7 @@ class Renderer:
         instances = np.zeros(depth.shape, dtype=np.int16)
         windows = self._windows(world.hazards, extrinsics) if world.hazards else []
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
-            if hazard.kind not in VERTICAL_KINDS:
+            if window is not None and hazard.kind not in VERTICAL_KINDS:
                 _SurfaceWindow(hazard, appearance, center, rays, gx, gy, depth, window).paint(
                     colour, instances, index + 1
                 )
@@ -205,7 +205,7 @@ class Renderer:
         sky = _SKY_HORIZON[:, None, None] + (_SKY_ZENITH - _SKY_HORIZON)[:, None, None] * elevation
         colour = sky + (colour - sky) * (depth > 0)
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
-            if hazard.kind in VERTICAL_KINDS:
+            if window is not None and hazard.kind in VERTICAL_KINDS:
                 _paint_vertical(hazard, appearance, center, rays, depth, window, colour, instances, index + 1)
         if rng is not None and appearance.noise_sigma > 0:
             row, col = rng.integers(0, _NOISE_PAD, 2)
@@ -254,9 +254,9 @@ class Renderer:
         map_y = _wrap((gy + shift_y) / TEXTURE_CELL_M, _TILE)
         return tuple(cv2.split(cv2.remap(self._tile, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)))
 
-    def _windows(self, hazards: tuple[Hazard, ...], extrinsics: Extrinsics) -> list[tuple[slice, slice]]:
-        """Per hazard, the pixel rectangle that can see it: its bounding box projected, or the whole frame when
-        part of the box is behind the camera."""
+    def _windows(self, hazards: tuple[Hazard, ...], extrinsics: Extrinsics) -> list[tuple[slice, slice] | None]:
+        """Per hazard, the pixel rectangle that can see it: its bounding box projected, the whole frame when
+        part of the box is behind the camera, or None when all of it is (the hazards the bike has passed)."""
         corners = [
             [hazard.x + dx, hazard.y + dy, z]
             for hazard in hazards
@@ -267,8 +267,11 @@ class Renderer:
         ]
         k, t_cw = self.intrinsics.tensor(dtype=torch.float64), extrinsics.tensor(dtype=torch.float64)
         projection = project_points(torch.tensor(corners, dtype=torch.float64).reshape(-1, 8, 3), k, t_cw)
-        windows = []
+        windows: list[tuple[slice, slice] | None] = []
         for uv, valid in zip(projection.uv.numpy(), projection.valid.numpy()):
+            if not valid.any():
+                windows.append(None)
+                continue
             if not valid.all():
                 windows.append((slice(None), slice(None)))
                 continue

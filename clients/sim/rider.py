@@ -39,6 +39,12 @@ class Rider:
         self._pending: deque[tuple[float, float, float]] = deque()
         self._held = initial
 
+    @property
+    def lags(self) -> bool:
+        """Whether what is recommended at ``t`` is acted on only after ``t``: then ``apply(t)`` never depends on
+        ``recommend(t, ...)``, and the two may be called in either order."""
+        return self.reaction_delay_s > TIME_EPS_S
+
     def recommend(self, t: float, accel: float, steer_rate: float) -> None:
         """Queue what the system recommends at time ``t`` (non-decreasing across calls)."""
         self._pending.append((t, accel, steer_rate))

@@ -6,11 +6,14 @@ import json
 from pathlib import Path
 
 import cv2
+import httpx
 import pytest
 
 from clients.sim.evaluate import run_eval, table, write_results
-from clients.sim.loop import LoopSettings
-from clients.sim.run import run_sim
+from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, trial_rng
+from clients.sim.rider import Rider
+from clients.sim.run import run_sim, service_url
+from clients.sim.scenario import load_scenario
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
 
@@ -36,6 +39,29 @@ def test_a_short_closed_loop_reaches_its_goal(short_scenario: Path, method: str)
     assert trial["goal_reached"] and 2.0 < trial["time_to_goal_s"] < 6.0
     assert 0.0 <= trial["exposure_distance_m"] < 3.0  # it rode past the pothole
     assert trial["control_hz"] > 0 and trial["max_lean_deg"] < 45.0
+
+
+class _PromptRider(Rider):
+    """The same rider, but the loop must wait for each plan before advancing the bike."""
+
+    @property
+    def lags(self) -> bool:
+        return False
+
+
+def test_advancing_the_bike_while_the_service_plans_changes_no_result(short_scenario: Path):
+    """With a reaction delay, the loop renders the next frame during /riskmap and /plan; the trial must be the
+    one the plain sequential loop drives."""
+    scenario = load_scenario(short_scenario)
+    paths = []
+    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+        loop = ClosedLoop(client, LoopSettings(max_time_s=4.0))
+        for rider_type in (Rider, _PromptRider):
+            rng = trial_rng(scenario, 0)
+            outcome = loop.drive(SimEnvironment(scenario.trial(0), rng), "full", rider_type(rng=rng), "overlap")
+            paths.append((outcome.record.x, outcome.record.y, outcome.record.lean))
+    assert Rider().lags and not Rider(reaction_delay_s=0.0).lags
+    assert paths[0] == paths[1] and len(paths[0][0]) > 40
 
 
 def test_eval_writes_a_table_i_shaped_table_results_and_figures(short_scenario: Path, tmp_path: Path):

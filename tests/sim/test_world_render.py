@@ -115,6 +115,19 @@ def test_cones_stand_in_front_of_the_road(renderer: Renderer) -> None:
     assert any(cue.kind == "traffic cone" for cue in find_cues(frame.image))
 
 
+def test_hazards_behind_the_bike_leave_the_frame_as_without_them(renderer: Renderer) -> None:
+    """The renderer skips hazards wholly behind the camera; what it draws must not change for it."""
+    passed = (
+        Hazard("cone", 7.0, -0.5, semi_x=0.15, semi_y=0.15, height_m=0.5),
+        Hazard("pothole", 6.0, 0.3, semi_x=1.2, semi_y=0.8, depth_m=0.1),
+    )
+    ahead = Hazard("pothole", 20.0, 0.0, semi_x=1.2, semi_y=0.8, depth_m=0.1)
+    seen = renderer.render(World(STRAIGHT, (*passed, ahead)), Appearance(), 12.0, 0.0, 0.0)
+    plain = renderer.render(World(STRAIGHT, (ahead,)), Appearance(), 12.0, 0.0, 0.0)
+    assert np.array_equal(seen.image, plain.image) and np.array_equal(seen.depth, plain.depth)
+    assert set(np.unique(seen.instances)) == {0, 3}
+
+
 def test_render_time(renderer: Renderer) -> None:
     trial = load_scenario(PAPER_1).trial(0)
     rng = np.random.default_rng(0)
