@@ -19,6 +19,20 @@ def _loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--riskmap-every", type=int, default=1, help="a new risk map every K control steps (default: 1, every step)"
     )
+    parser.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=1,
+        help="trials driven at once against the service (default: 1; each trial's control rate then shares the "
+        "machine)",
+    )
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def _loop_settings(args: argparse.Namespace) -> LoopSettings:
@@ -126,6 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             _loop_settings(args),
             progress=not args.json,
             publish=args.publish,
+            jobs=args.jobs,
         )
         print_summary(report, args.json)
         return 0
@@ -135,7 +150,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from clients.sim.evaluate import evaluate_and_write, table
 
         report, written = evaluate_and_write(
-            Path(args.out), trials=args.trials, url=args.url, settings=_loop_settings(args), progress=not args.json
+            Path(args.out),
+            trials=args.trials,
+            url=args.url,
+            settings=_loop_settings(args),
+            progress=not args.json,
+            jobs=args.jobs,
         )
         if args.json:
             print(

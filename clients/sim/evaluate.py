@@ -36,13 +36,14 @@ def run_eval(
     url: str | None = None,
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
+    jobs: int = 1,
 ) -> dict[str, object]:
-    """Every (scenario, method) pair against one service (started here unless ``url``)."""
+    """Every (scenario, method) pair against one service (started here unless ``url``), ``jobs`` trials at once."""
     entries = []
     with service_url(url) as base:
         for path in scenarios:
             for method in methods:
-                entries.append(run_sim(path, method, trials, url=base, settings=settings, progress=progress))
+                entries.append(run_sim(path, method, trials, url=base, settings=settings, progress=progress, jobs=jobs))
     return {"entries": entries, "paper_table_i": PAPER_TABLE_I}
 
 
@@ -128,10 +129,11 @@ def evaluate_and_write(
     url: str | None = None,
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
+    jobs: int = 1,
 ) -> tuple[dict[str, object], list[Path]]:
     """``run_eval``, then the results JSON, trajectory figures and triptychs, all against one service."""
     with service_url(url) as base:
-        report = run_eval(scenarios, methods, trials, base, settings, progress)
+        report = run_eval(scenarios, methods, trials, base, settings, progress, jobs)
         written = write_results(report, out_dir) + write_triptych_figures(report, out_dir, base)
     return report, written
 

@@ -5,9 +5,11 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
+from typing import TypeVar
 
 import httpx
 
@@ -42,22 +44,41 @@ def run_sim(
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
     publish: bool = False,
+    jobs: int = 1,
 ) -> dict[str, object]:
-    """``publish``: post every step to the service's dashboard feed (clients/sim/publish.py)."""
+    """``publish``: post every step to the service's dashboard feed (clients/sim/publish.py); ``jobs``: trials
+    driven at once (each trial's control rate then shares the machine with the others)."""
     scenario = load_scenario(scenario_path)
     if seed is not None:
         scenario = scenario.model_copy(update={"seed": seed})
     count = trials if trials is not None else scenario.trials
-    outcomes = []
     with service_url(url) as base, httpx.Client(base_url=base, timeout=60.0) as client:
         loop = ClosedLoop(client, settings, on_step=FeedPublisher(client) if publish else None)
-        for index in range(count):
-            outcomes.append(loop.run(scenario, index, method))
-            if progress:
-                print(f"\r{scenario.name} {method}: trial {index + 1}/{count}", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
+        label = f"{scenario.name} {method}" if progress else None
+        outcomes = run_trials(lambda index: loop.run(scenario, index, method), count, jobs, label)
     return sim_report(scenario, scenario_path, method, outcomes)
+
+
+Outcome = TypeVar("Outcome")
+
+
+def run_trials(
+    drive: Callable[[int], Outcome], count: int, jobs: int = 1, progress_label: str | None = None
+) -> list[Outcome]:
+    """Trials ``0 … count-1`` by ``drive``, ``jobs`` at a time (the service batches their plans), in index order;
+    ``progress_label`` prints a progress line to stderr as trials finish."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    outcomes: dict[int, Outcome] = {}
+    with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sim-trial") as pool:
+        running = {pool.submit(drive, index): index for index in range(count)}
+        for done in as_completed(running):
+            outcomes[running[done]] = done.result()
+            if progress_label is not None:
+                print(f"\r{progress_label}: trial {len(outcomes)}/{count}", end="", file=sys.stderr, flush=True)
+    if progress_label is not None:
+        print(file=sys.stderr)
+    return [outcomes[index] for index in range(count)]
 
 
 def sim_report(

@@ -57,7 +57,7 @@ def find_depressions(depth: MetricDepth, params: ReliefParams = ReliefParams()) 
     if geometry is None:
         return []
     depth_map, valid, plane = geometry.depth, geometry.valid, geometry.plane
-    dip = -geometry.height()  # metres below the plane, > 0 under the road surface
+    dip = -geometry.height  # metres below the plane, > 0 under the road surface
     # Hysteresis: a region is seeded where it is clearly below the road and takes in the shallower pixels around
     # it that belong to the same hole, out to near its rim.
     seeds = (valid & (dip > params.min_dip_m)).numpy()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -51,14 +52,23 @@ class Plane:
     inlier_ratio: float
 
 
+def _fit_sample(count: int, params: RoadPlaneParams, generator: torch.Generator) -> torch.Tensor | None:
+    """Indices of the ``max_fit_points`` of ``count`` points that the fit uses, or None to use all of them.
+
+    Drawn with replacement: a permutation of every point costs more than the whole fit on a full frame."""
+    if count <= params.max_fit_points:
+        return None
+    return torch.randint(count, (params.max_fit_points,), generator=generator)
+
+
 def fit_plane_ransac(points: torch.Tensor, params: RoadPlaneParams, generator: torch.Generator) -> Plane | None:
     """RANSAC over ``points (N, 3)``, refined by least squares on the inliers of the best candidate."""
     count = points.shape[0]
     if count < 3:
         return None
-    if count > params.max_fit_points:
-        # Drawn with replacement: a permutation of every point costs more than the whole fit on a full frame.
-        points = points[torch.randint(count, (params.max_fit_points,), generator=generator)]
+    pick = _fit_sample(count, params, generator)
+    if pick is not None:
+        points = points[pick]
         count = points.shape[0]
     samples = points[torch.randint(count, (params.iterations, 3), generator=generator)]
     normals = torch.linalg.cross(samples[:, 1] - samples[:, 0], samples[:, 2] - samples[:, 0])
@@ -159,8 +169,9 @@ class RoadGeometry:
     """(H, W) bool: depth present and within range."""
     plane: Plane
 
+    @cached_property
     def height(self) -> torch.Tensor:
-        """(H, W) metres above the road plane (< 0 below it)."""
+        """(H, W) metres above the road plane (< 0 below it); computed once, read by every use of the frame."""
         return self.points @ self.plane.normal + self.plane.offset
 
 
@@ -187,7 +198,10 @@ def road_geometry(
         return None
     points = backproject_depth(torch.where(valid, depth_map, torch.zeros_like(depth_map)), intrinsics.tensor())
     generator = torch.Generator().manual_seed(fit.seed)
-    plane = fit_plane_ransac(points[valid], fit, generator)
+    # Only the pixels the fit draws are gathered (the same draw as from all valid points, without copying them).
+    candidates = valid.flatten().nonzero().squeeze(1)
+    pick = _fit_sample(candidates.numel(), fit, generator)
+    plane = fit_plane_ransac(points.view(-1, 3)[candidates if pick is None else candidates[pick]], fit, generator)
     if plane is None or plane.inlier_ratio < min_inlier_ratio:
         return None
     return RoadGeometry(depth_map, points, valid, plane)
@@ -198,7 +212,7 @@ def depths_below_frame_plane(
 ) -> list[DepthEstimate]:
     """Depth of each hazard below the whole frame's road plane: one fit for every hazard, where
     ``estimate_hazard_depths`` fits one per hazard (more robust on a crowned or warped road, and slower)."""
-    below = -geometry.height()
+    below = -geometry.height
     estimates = []
     for mask in masks:
         inside = (torch.as_tensor(mask) != 0) & geometry.valid

@@ -45,7 +45,7 @@ class StandingObstacle:
 
 def standing_obstacles(geometry: RoadGeometry, segments: Sequence[tuple[str, np.ndarray]]) -> list[StandingObstacle]:
     """The footprint of every ``(label, mask)`` segment that stands above the road plane."""
-    height = geometry.height()
+    height = geometry.height
     normal = geometry.plane.normal
     found = []
     for label, mask in segments:

@@ -88,3 +88,20 @@ def test_the_demo_prints_a_table_i_row_per_method_and_writes_its_figures(short_s
         assert f"short-paper-1 · {method}: success" in out
     assert (tmp_path / "trajectories-short-paper-1.png").exists()
     assert (tmp_path / "triptych-short-paper-1.png").exists()
+
+
+def test_trials_run_jobs_at_a_time_come_back_in_index_order():
+    import threading
+
+    from clients.sim.run import run_trials
+
+    started = threading.Barrier(3, timeout=10)  # three trials must be in flight at once, or this times out
+
+    def drive(index: int):
+        if index < 3:
+            started.wait()
+        return index * 10
+
+    assert run_trials(drive, 7, jobs=3) == [0, 10, 20, 30, 40, 50, 60]
+    with pytest.raises(ValueError, match="jobs"):
+        run_trials(drive, 1, jobs=0)
