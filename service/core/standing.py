@@ -5,7 +5,8 @@ The risk map is sampled through the ground homography, which reads every pixel a
 lands metres behind the cone, and only the few rows at its base are where the cone is. A few rows are easy to
 miss and cost no more than a stain. With metric depth each of a segment's pixels is a 3-D point; a segment
 whose points rise more than ``STANDING_HEIGHT_M`` above the road plane stands, and its footprint is the circle
-around those points dropped onto the plane. Touching it is then infeasible for the planner, as for any obstacle.
+around those points dropped onto the plane; so does any other compact group of raised points, segmented or not.
+Touching one is then infeasible for the planner, as for any obstacle.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 
@@ -25,6 +27,12 @@ MIN_RADIUS_M = 0.1
 """Footprints are at least this wide: a camera sees a post's or cone's front, not its full girth."""
 _ABOVE_ROAD_M = 0.03
 """Points lower than this are the road around the base, not the object."""
+OBSTACLE_LABEL = "obstacle"
+"""What a standing group of points that no segment names is called."""
+MIN_UNLABELLED_PIXELS = 6
+"""Smaller groups of raised points are depth noise (a 0.5 m cone 30 m ahead is about 16 pixels)."""
+MAX_UNLABELLED_RADIUS_M = 1.5
+"""Wider unnamed groups are taken for ground rising away from the frame's plane (a slope ahead), not an object."""
 
 
 @dataclass(frozen=True)
@@ -44,20 +52,39 @@ class StandingObstacle:
 
 
 def standing_obstacles(geometry: RoadGeometry, segments: Sequence[tuple[str, np.ndarray]]) -> list[StandingObstacle]:
-    """The footprint of every ``(label, mask)`` segment that stands above the road plane."""
-    height = geometry.height
-    normal = geometry.plane.normal
-    found = []
+    """The footprint of every ``(label, mask)`` segment that stands above the road plane, then of every other
+    compact group of points that does (labelled ``obstacle``): depth finds a cone whatever its colour, from
+    further off than its colour can (JPEG washes a small cone's orange out)."""
+    height, valid = geometry.height, geometry.valid
+    found, claimed = [], torch.zeros_like(valid)
     for label, mask in segments:
-        inside = torch.as_tensor(mask) & geometry.valid
-        if not inside.any():
+        inside = torch.as_tensor(mask) & valid
+        footprint = _footprint(geometry, label, inside) if inside.any() else None
+        if footprint is not None:
+            found.append(footprint)
+            claimed |= inside
+    raised = ((height > _ABOVE_ROAD_M) & valid).numpy().astype(np.uint8)
+    count, components, stats, _ = cv2.connectedComponentsWithStats(raised, connectivity=8)
+    for index in range(1, count):
+        if stats[index, cv2.CC_STAT_AREA] < MIN_UNLABELLED_PIXELS:
             continue
-        heights = height[inside]
-        if float(torch.quantile(heights, 0.9)) < STANDING_HEIGHT_M:
+        group = torch.from_numpy(components == index)
+        if (group & claimed).any():  # the rest of a segment's object (its mask rarely covers all of it)
             continue
-        above = heights > _ABOVE_ROAD_M
-        base = geometry.points[inside][above] - heights[above, None] * normal  # dropped onto the plane
-        centre = base.mean(dim=0)
-        radius = max(float((base - centre).norm(dim=1).max()), MIN_RADIUS_M)
-        found.append(StandingObstacle(label, *(float(value) for value in centre), radius=radius))
+        footprint = _footprint(geometry, OBSTACLE_LABEL, group)
+        if footprint is not None and footprint.radius <= MAX_UNLABELLED_RADIUS_M:
+            found.append(footprint)
     return found
+
+
+def _footprint(geometry: RoadGeometry, label: str, inside: torch.Tensor) -> StandingObstacle | None:
+    """The footprint of the points ``inside`` (a non-empty (H, W) mask of valid pixels), None if they do not
+    stand."""
+    heights = geometry.height[inside]
+    if float(torch.quantile(heights, 0.9)) < STANDING_HEIGHT_M:
+        return None
+    above = heights > _ABOVE_ROAD_M
+    base = geometry.points[inside][above] - heights[above, None] * geometry.plane.normal  # dropped onto the plane
+    centre = base.mean(dim=0)
+    radius = max(float((base - centre).norm(dim=1).max()), MIN_RADIUS_M)
+    return StandingObstacle(label, *(float(value) for value in centre), radius=radius)
