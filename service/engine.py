@@ -101,6 +101,13 @@ class RiskmapOutcome:
     """Segments that stand above the road, located from depth (none without metric depth)."""
 
 
+def _ground_scale(depth: MetricDepth | None, mask: np.ndarray) -> tuple[float, float] | None:
+    """Pixels per metre of road at a hazard (what sizes its contextual halo), where the frame's road is known."""
+    if depth is None or depth.geometry is None:
+        return None
+    return depth.geometry.ground_scale(mask, depth.intrinsics)
+
+
 class DeviceEngine:
     def __init__(self, device: str, settings: Settings) -> None:
         torch.empty(1, device=device)  # a device that is not there fails the worker's load here, saying why
@@ -170,6 +177,7 @@ class DeviceEngine:
                 risk_by_label.get(segment.label.lower(), 0.0),
                 min(max(segment.confidence, 0.0), 1.0),
                 estimate.depth_m,
+                _ground_scale(depth, segment.mask),
             )
             for segment, estimate in zip(segments, estimates)
         ]

@@ -4,7 +4,9 @@ Inside hazard i's mask ``M_i``::
 
     C_i = α_vlm·c_vlm_i + α_area·σ(κ_a(|M_i|/(H·W) − η_a)) + α_conf·p_i + α_depth·min(1, d_i/d_ref)
 
-clipped to ``[0, C_max]``; ``C_risk = max_i C_i`` and 0 outside every mask.
+clipped to ``[0, C_max]``; ``C_risk = max_i C_i``. Ours beyond the paper: the contextual term of a hazard that
+depth confirms also reaches past its mask, ``α_vlm·c_vlm_i·(1 − r/r_halo)`` at ``r`` metres of road from it
+(``FusionWeights.halo_m``); elsewhere the cost is 0.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 import torch
 
@@ -39,6 +42,15 @@ class FusionWeights:
     depth_ref_m: float = 0.10
     """Depth that saturates the depth factor: a 10 cm hole can bend a rim or unseat a rider."""
     c_max: float = 3.0
+    halo_m: float = 1.0
+    """How far past a hazard's edge, on the road, its contextual term reaches, falling linearly to 0 there. What
+    a reasoner judges about a hazard (broken edges, loose stones, the splash of a puddle) reaches beyond the
+    outline a segmenter draws; the area, confidence and depth factors measure the outline itself, so they stay
+    inside it, and the w/o-VLM ablation has no halo."""
+    halo_min_depth_m: float = 0.02
+    """Only a hazard that depth confirms, this far below the road plane, gets a halo. A metre of cost around an
+    appearance-only finding would multiply its false alarms: gravel is falsely found at lane paint and the road's
+    edge, and haloes there pushed the bike across the road in paper scenario 2."""
 
     def __post_init__(self) -> None:
         require_finite_fields(self, "fusion")
@@ -46,6 +58,8 @@ class FusionWeights:
             raise InputError("fusion.depth_ref_m", "must be > 0")
         if self.c_max <= 0:
             raise InputError("fusion.c_max", "must be > 0")
+        if self.halo_m < 0:
+            raise InputError("fusion.halo_m", "must be >= 0")
 
     def without_vlm(self) -> FusionWeights:
         """The paper's "w/o VLM" ablation: the contextual term switched off."""
@@ -65,6 +79,9 @@ class Hazard:
     """Detection confidence of the segmenter, in [0, 1]."""
     depth_m: float | None = None
     """Depth below the fitted road plane in metres; None when unknown (no depth data, or the fit failed)."""
+    ground_scale: tuple[float, float] | None = None
+    """Pixels per metre of road at the hazard, across the view and along it; None when unknown (no metric depth),
+    and then the contextual term stays inside the mask."""
 
 
 @dataclass(frozen=True)
@@ -191,4 +208,44 @@ def fuse_risk_map(
     # Painting in ascending cost order leaves every pixel with the largest C_i of the masks covering it.
     for index in sorted(range(len(masks)), key=lambda i: breakdown[i].total):
         cost.masked_fill_(masks[index], breakdown[index].total)
+    for hazard, mask, scored in zip(hazards, masks, breakdown if weights.halo_m > 0 else []):
+        contextual = min(weights.alpha_vlm * scored.vlm_score, weights.c_max)
+        confirmed = hazard.depth_m is not None and hazard.depth_m >= weights.halo_min_depth_m
+        if confirmed and hazard.ground_scale is not None and scored.bbox is not None and contextual > 0:
+            _raise_halo(cost, mask, scored.bbox, hazard.ground_scale, weights.halo_m, contextual)
     return RiskMap(cost=cost, max_cost=weights.c_max, hazards=breakdown)
+
+
+_MAX_STRETCHED_ROWS = 4096
+"""Bounds the distance transform's image for a hazard seen at a grazing angle far off."""
+
+
+def _raise_halo(
+    cost: torch.Tensor,
+    mask: torch.Tensor,
+    bbox: tuple[int, int, int, int],
+    scale: tuple[float, float],
+    reach_m: float,
+    value: float,
+) -> None:
+    """Raise ``cost`` to ``value·(1 − r/reach_m)`` at ``r < reach_m`` metres of road from ``mask``.
+
+    Distances are taken at the hazard's own scale (``(across, along)`` pixels per metre): the window is stretched
+    so that a pixel spans as much road down as across, measured by a distance transform, and shrunk back (to
+    within half a pixel of the frame: a far hazard's rows are tens of centimetres of road each)."""
+    across, along = scale
+    u0, v0, u1, v1 = bbox
+    height, width = mask.shape
+    pad_u, pad_v = math.ceil(reach_m * across), math.ceil(reach_m * along)
+    rows = slice(max(v0 - pad_v, 0), min(v1 + pad_v + 1, height))
+    cols = slice(max(u0 - pad_u, 0), min(u1 + pad_u + 1, width))
+    inside = mask[rows, cols].to(torch.float32).cpu().numpy()
+    size = (inside.shape[1], inside.shape[0])
+    stretched_rows = min(max(1, round(inside.shape[0] * across / along)), _MAX_STRETCHED_ROWS)
+    # INTER_AREA averages the rows that shrinking merges (any part of the mask stays > 0); growing, it repeats them.
+    stretched = cv2.resize(inside, (size[0], stretched_rows), interpolation=cv2.INTER_AREA)
+    metres = cv2.distanceTransform((stretched == 0).astype(np.uint8), cv2.DIST_L2, 3) / across
+    metres = cv2.resize(metres, size, interpolation=cv2.INTER_LINEAR)
+    halo = torch.from_numpy(np.clip(1.0 - metres / reach_m, 0.0, 1.0).astype(np.float32) * value).to(cost.device)
+    window = cost[rows, cols]
+    window.copy_(torch.maximum(window, halo))

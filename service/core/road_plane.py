@@ -174,6 +174,16 @@ class RoadGeometry:
         """(H, W) metres above the road plane (< 0 below it); computed once, read by every use of the frame."""
         return self.points @ self.plane.normal + self.plane.offset
 
+    def ground_scale(self, mask: torch.Tensor | np.ndarray, intrinsics: Intrinsics) -> tuple[float, float] | None:
+        """Pixels per metre of road at a region's median depth ``z``, ``(across, along)`` the view; None when the
+        region has no depth. Across, ``f_x / z``; along, a road row at depth ``z`` lies ``f_y·h/z`` below the
+        horizon for a camera ``h`` above the road, so it moves ``f_y·h/z²`` per metre."""
+        inside = (torch.as_tensor(mask) != 0) & self.valid
+        if not inside.any():
+            return None
+        z = float(self.depth[inside].median())
+        return intrinsics.fx / z, intrinsics.fy * self.plane.offset / (z * z)
+
 
 FRAME_MAX_RANGE_M = 45.0
 """Ground beyond this is not fitted: a depth camera's useful range for centimetres of relief."""

@@ -115,3 +115,42 @@ def test_bad_weights_name_the_field():
         FusionWeights(depth_ref_m=0.0)
     with pytest.raises(InputError, match=r"fusion\.alpha_vlm"):
         FusionWeights(alpha_vlm=float("nan"))
+
+
+def _halo_map(
+    weights: FusionWeights = FusionWeights(),
+    scale: tuple[float, float] | None = (10.0, 10.0),
+    depth_m: float | None = 0.05,
+):
+    """A 40×60 frame, a 10×10 px hazard 5 cm deep in its middle, 10 px per metre of road each way unless told."""
+    mask = np.zeros((40, 60), dtype=bool)
+    mask[15:25, 25:35] = True
+    hazard = Hazard("pothole", mask, vlm_risk=0.8, confidence=0.5, depth_m=depth_m, ground_scale=scale)
+    return fuse_risk_map([hazard], 40, 60, weights)
+
+
+def test_the_contextual_term_reaches_a_halo_metre_past_the_hazard_falling_to_zero():
+    risk = _halo_map()
+    cost, contextual = risk.cost.numpy(), FusionWeights().alpha_vlm * 0.8
+    assert cost[20, 30] == pytest.approx(risk.hazards[0].total)  # inside: the hazard's whole cost
+    assert cost[20, 39] == pytest.approx(contextual * (1 - 0.5), abs=0.03)  # 0.5 m right of its edge
+    assert cost[29, 30] == pytest.approx(contextual * (1 - 0.5), abs=0.03)  # 0.5 m below it
+    assert cost[20, 46] == 0.0 and cost[37, 30] == 0.0  # 1.2 m off
+    assert risk.hazards[0].pixels == 100  # the breakdown still describes the mask alone
+
+
+def test_the_halo_follows_the_road_scale_and_is_for_confirmed_hazards_and_the_contextual_term_alone():
+    stretched = _halo_map(scale=(10.0, 2.5)).cost.numpy()  # rows 4× coarser: a row is 0.4 m of road
+    contextual = FusionWeights().alpha_vlm * 0.8
+    # 2 rows below the mask: 0.8 m between row centres, 0.6 m from the mask's edge (to within half a pixel).
+    assert contextual * (1 - 0.8) - 0.01 <= stretched[26, 30] <= contextual * (1 - 0.6) + 0.01
+    assert stretched[28, 30] == 0.0  # 1.6 m
+    for no_halo in (
+        _halo_map(FusionWeights().without_vlm()),
+        _halo_map(scale=None),
+        _halo_map(FusionWeights(halo_m=0)),
+    ):
+        cost = no_halo.cost.numpy()
+        assert cost[20, 36] == 0.0 and cost[20, 30] > 0.0
+    with pytest.raises(InputError):
+        FusionWeights(halo_m=-1.0)

@@ -1,6 +1,8 @@
 import numpy as np
 import pytest
+import torch
 
+from service.core.camera import project_points
 from service.core.errors import InputError
 from service.core.road_plane import RoadPlaneParams, depths_below_frame_plane, estimate_hazard_depths, road_geometry
 from service.synthetic import Pothole, road_scene
@@ -74,3 +76,20 @@ def test_one_frame_plane_measures_every_hazard_as_the_ring_planes_do(noise_m):
         assert abs(one.depth_m - ring.depth_m) < 0.005
     (empty,) = depths_below_frame_plane(geometry, [np.zeros_like(scene.masks[0])])
     assert empty.depth_m is None and empty.status == "no-depth-in-mask"
+
+
+def test_ground_scale_is_the_pixels_a_metre_of_road_spans_at_the_hazard():
+    pothole = Pothole(x=12.0, y=0.0, semi_x=0.6, semi_y=0.4, depth=0.05)
+    scene = road_scene([pothole])
+    geometry = road_geometry(scene.depth, scene.intrinsics)
+    assert geometry is not None
+    across, along = geometry.ground_scale(scene.masks[0], scene.intrinsics)
+    # The pixels of road points a metre apart around the pothole, projected by the core camera model.
+    points = torch.tensor(
+        [[12.0, -0.5, 0.0], [12.0, 0.5, 0.0], [11.5, 0.0, 0.0], [12.5, 0.0, 0.0]], dtype=torch.float64
+    )
+    intrinsics, extrinsics = scene.intrinsics.tensor(dtype=torch.float64), scene.extrinsics.tensor(dtype=torch.float64)
+    uv = project_points(points, intrinsics, extrinsics).uv
+    assert across == pytest.approx(float(abs(uv[0, 0] - uv[1, 0])), rel=0.05)
+    assert along == pytest.approx(float(abs(uv[2, 1] - uv[3, 1])), rel=0.15)
+    assert geometry.ground_scale(np.zeros_like(scene.masks[0]), scene.intrinsics) is None
