@@ -31,6 +31,8 @@ OBSTACLE_LABEL = "obstacle"
 """What a standing group of points that no segment names is called."""
 MIN_UNLABELLED_PIXELS = 6
 """Smaller groups of raised points are depth noise (a 0.5 m cone 30 m ahead is about 16 pixels)."""
+MAX_UNLABELLED_GROUPS = 32
+"""Only the largest groups are looked at, so noisy depth (hundreds of specks) cannot make a risk map slow."""
 MAX_UNLABELLED_RADIUS_M = 1.5
 """Wider unnamed groups are taken for ground rising away from the frame's plane (a slope ahead), not an object."""
 
@@ -64,11 +66,16 @@ def standing_obstacles(geometry: RoadGeometry, segments: Sequence[tuple[str, np.
             found.append(footprint)
             claimed |= inside
     raised = ((height > _ABOVE_ROAD_M) & valid).numpy().astype(np.uint8)
-    count, components, stats, _ = cv2.connectedComponentsWithStats(raised, connectivity=8)
-    for index in range(1, count):
-        if stats[index, cv2.CC_STAT_AREA] < MIN_UNLABELLED_PIXELS:
-            continue
-        group = torch.from_numpy(components == index)
+    _, components, stats, _ = cv2.connectedComponentsWithStats(raised, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    largest = [int(i) + 1 for i in np.argsort(-areas)[:MAX_UNLABELLED_GROUPS] if areas[i] >= MIN_UNLABELLED_PIXELS]
+    for index in largest:
+        left, top, width, tall = (
+            int(stats[index, key]) for key in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
+        )
+        group = torch.zeros_like(valid)
+        window = (slice(top, top + tall), slice(left, left + width))
+        group[window] = torch.from_numpy(components[window] == index)
         if (group & claimed).any():  # the rest of a segment's object (its mask rarely covers all of it)
             continue
         footprint = _footprint(geometry, OBSTACLE_LABEL, group)
