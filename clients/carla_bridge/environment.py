@@ -79,6 +79,7 @@ class CarlaEnvironment:
     ) -> None:
         self.goal = trial.goal
         self.hazards = trial.world.hazards
+        self.road = trial.world.road
         self.jpeg_quality = trial.appearance.jpeg_quality
         self.params = BikeParams()
         self._stage, self._trial, self._camera, self._props = stage, trial, camera, props

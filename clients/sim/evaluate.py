@@ -61,7 +61,8 @@ def table(report: dict[str, object]) -> str:
     by_key = {(str(e["scenario"]), str(e["method"])): e for e in entries}
     header = "".join(f"{'ours / paper · ' + str(index + 1):>22}" for index in range(len(scenarios)))
     lines = [f"{'metric':<22}{'method':<8}{header}"]
-    for metric, percent in (("success_rate", True), ("exposure_distance_m", False), ("clearance_m", False)):
+    rows = (("success_rate", True), ("exposure_distance_m", False), ("clearance_m", False), ("off_road_rate", True))
+    for metric, percent in rows:
         for method in methods:
             paper = PAPER_TABLE_I.get(metric, {}).get(method, (None,) * len(scenarios))
             cells = []

@@ -23,7 +23,7 @@ from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
 from clients.sim.render import Frame, Renderer
 from clients.sim.rider import Rider
 from clients.sim.scenario import Scenario, Trial
-from clients.sim.world import Hazard
+from clients.sim.world import Hazard, Road
 from service.core.dynamics import BikeParams
 from service.imaging import encode_depth_png, encode_jpeg
 
@@ -52,6 +52,8 @@ class Environment(Protocol):
     goal: tuple[float, float]
     hazards: tuple[Hazard, ...]
     """Ground truth, for the metrics only."""
+    road: Road
+    """The road, for the metrics only (the methods are not told where it ends)."""
     jpeg_quality: int
     """How the camera's frames are compressed for upload."""
     params: BikeParams
@@ -75,6 +77,7 @@ class SimEnvironment:
         self.trial, self.rng = trial, rng
         self.goal = trial.goal
         self.hazards = trial.world.hazards
+        self.road = trial.world.road
         self.jpeg_quality = trial.appearance.jpeg_quality
         self.params = BikeParams()
         self._bike = TruthBike(self.params, rng=rng)
@@ -281,6 +284,7 @@ class ClosedLoop:
             lateral_accel=list(columns[7]),
             goal=environment.goal,
             hazards=environment.hazards,
+            road=environment.road,
             wall_time_s=wall,
             steps=len(rows),
         )

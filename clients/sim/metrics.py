@@ -1,5 +1,6 @@
 """What a trial scored, as the paper defines it: success (no contact with any hazard), exposure distance,
-clearance, goal reached and time to goal, peak lean and lateral acceleration, and the control rate achieved.
+clearance, goal reached and time to goal, peak lean and lateral acceleration, and the control rate achieved;
+and, beyond the paper, how far the body left the asphalt (success as the paper defines it ignores the road).
 
 Hazards are read through six attributes only (``kind, x, y, semi_x, semi_y, yaw``): each is an ellipse with
 half-axes ``semi_x, semi_y`` in its own frame, rotated by ``yaw`` about its centre ``(x, y)``. Every kind is an
@@ -17,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
+from clients.sim.world import Road
 from service.core.dynamics import BikeParams
 
 GRID_M = 0.1
@@ -61,6 +63,8 @@ class TrialRecord:
     wall_time_s: float
     steps: int
     goal_radius_m: float = 2.0
+    road: Road | None = None
+    """The road ridden, for the off-road distance; None where the world's road is not known."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,8 @@ class TrialMetrics:
     max_lean_deg: float
     max_lateral_accel_mps2: float
     control_hz: float
+    off_road_m: float = math.nan
+    """How far the footprint's corners went past the asphalt's edges at worst, 0 if never; NaN without a road."""
 
 
 def _into_frame(px: Values, py: Values, ox: Values, oy: Values, yaw: Values) -> tuple[np.ndarray, np.ndarray]:
@@ -127,6 +133,16 @@ def _gap(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, hazard: Hazard, bike: Bi
     return _box_distance(u, w, bike).min(axis=1)
 
 
+def _off_road(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, road: Road, bike: BikeParams) -> float:
+    """The furthest any corner of the footprint went past either edge of the asphalt, 0 if none did."""
+    along = np.array([-bike.rear_overhang, bike.length - bike.rear_overhang])
+    u, w = (values.ravel() for values in np.meshgrid(along, np.array([-bike.width / 2, bike.width / 2])))
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    _, offset = road.to_road((x[:, None] + c * u - s * w).ravel(), (y[:, None] + s * u + c * w).ravel())
+    beyond = np.maximum(road.right_edge_m - offset, offset - road.left_edge_m)
+    return max(float(beyond.max(initial=0.0)), 0.0)
+
+
 def trial_metrics(record: TrialRecord, bike: BikeParams) -> TrialMetrics:
     """Score one trial; the footprint is ``bike.length`` × ``bike.width`` from ``bike.rear_overhang`` behind the
     reference point, oriented by yaw."""
@@ -150,6 +166,7 @@ def trial_metrics(record: TrialRecord, bike: BikeParams) -> TrialMetrics:
         max_lean_deg=math.degrees(float(np.abs(np.asarray(record.lean, dtype=float)).max(initial=0.0))),
         max_lateral_accel_mps2=float(np.abs(np.asarray(record.lateral_accel, dtype=float)).max(initial=0.0)),
         control_hz=record.steps / record.wall_time_s if record.wall_time_s > 0 else math.nan,
+        off_road_m=math.nan if record.road is None else _off_road(x, y, yaw, record.road, bike),
     )
 
 
@@ -160,6 +177,7 @@ def aggregate(metrics: list[TrialMetrics]) -> dict:
         raise ValueError("aggregate needs at least one trial")
     times = [m.time_to_goal_s for m in metrics if m.time_to_goal_s is not None]
     rates = [m.control_hz for m in metrics if not math.isnan(m.control_hz)]
+    off_road = [m.off_road_m for m in metrics if not math.isnan(m.off_road_m)]
     return {
         "success_rate": statistics.fmean(m.success for m in metrics),
         "exposure_distance_m": statistics.fmean(m.exposure_distance_m for m in metrics),
@@ -168,5 +186,7 @@ def aggregate(metrics: list[TrialMetrics]) -> dict:
         "mean_time_to_goal_s": statistics.fmean(times) if times else None,
         "max_lean_deg": max(m.max_lean_deg for m in metrics),
         "control_hz": statistics.median(rates) if rates else math.nan,
+        "off_road_rate": statistics.fmean(m > 0 for m in off_road) if off_road else math.nan,
+        "max_off_road_m": max(off_road) if off_road else math.nan,
         "trials": len(metrics),
     }

@@ -103,5 +103,6 @@ def print_summary(report: dict[str, object], as_json: bool) -> None:
     print(
         f"{report['scenario']} · {report['method']}: success {float(report['success_rate']):.0%} over "
         f"{report['trials']} trials, exposure {float(report['exposure_distance_m']):.2f} m, clearance "
-        f"{float(report['clearance_m']):.2f} m, {float(report['control_hz']):.1f} steps/s"
+        f"{float(report['clearance_m']):.2f} m, off the asphalt in {float(report['off_road_rate']):.0%} of trials, "
+        f"{float(report['control_hz']):.1f} steps/s"
     )

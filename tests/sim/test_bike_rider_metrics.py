@@ -193,6 +193,19 @@ def test_goal_time_and_rates():
     assert not missed.goal_reached and missed.time_to_goal_s is None
 
 
+def test_off_road_is_how_far_the_body_went_past_the_asphalt():
+    from clients.sim.world import Road
+
+    road = Road("straight", 100.0)  # asphalt from y = -1.75 (right edge) to 5.25 (two 3.5 m lanes)
+    on_road = _record(0.0, [])
+    on_road.road = road
+    assert trial_metrics(on_road, PARAMS).off_road_m == 0.0
+    wide = _record(-1.6, [])  # the body's right side at -2.0: 0.25 m onto the shoulder
+    wide.road = road
+    assert trial_metrics(wide, PARAMS).off_road_m == pytest.approx(1.6 + PARAMS.width / 2 - 1.75)
+    assert math.isnan(trial_metrics(_record(-1.6, []), PARAMS).off_road_m)  # no road given
+
+
 def test_peak_lean_and_lateral_acceleration():
     record = _record(0.0, [])
     record.lean = [0.0, -math.radians(30.0), math.radians(20.0)]
@@ -203,11 +216,15 @@ def test_peak_lean_and_lateral_acceleration():
 
 
 def test_aggregate_math():
-    def trial(success: bool, exposure: float, time: float | None, lean: float, hz: float) -> TrialMetrics:
-        return TrialMetrics(success, exposure, exposure / 2, time is not None, time, lean, 3.0, hz)
+    def trial(success: bool, exposure: float, time: float | None, lean: float, hz: float, off: float) -> TrialMetrics:
+        return TrialMetrics(success, exposure, exposure / 2, time is not None, time, lean, 3.0, hz, off)
 
     summary = aggregate(
-        [trial(True, 2.0, 4.0, 10.0, 30.0), trial(False, 0.0, None, 40.0, 10.0), trial(True, 1.0, 6.0, 20.0, 20.0)]
+        [
+            trial(True, 2.0, 4.0, 10.0, 30.0, 0.0),
+            trial(False, 0.0, None, 40.0, 10.0, 0.3),
+            trial(True, 1.0, 6.0, 20.0, 20.0, 0.1),
+        ]
     )
     assert summary == {
         "success_rate": pytest.approx(2 / 3),
@@ -217,6 +234,8 @@ def test_aggregate_math():
         "mean_time_to_goal_s": pytest.approx(5.0),
         "max_lean_deg": 40.0,
         "control_hz": 20.0,
+        "off_road_rate": pytest.approx(2 / 3),
+        "max_off_road_m": 0.3,
         "trials": 3,
     }
     with pytest.raises(ValueError):
