@@ -179,7 +179,7 @@ class RoadGeometry:
         region has no depth. Across, ``f_x / z``; along, a road row at depth ``z`` lies ``f_y·h/z`` below the
         horizon for a camera ``h`` above the road, so it moves ``f_y·h/z²`` per metre."""
         inside = (torch.as_tensor(mask) != 0) & self.valid
-        if not inside.any():
+        if not inside.any() or self.plane.offset <= 0:  # a plane through the camera gives the road no scale
             return None
         z = float(self.depth[inside].median())
         return intrinsics.fx / z, intrinsics.fy * self.plane.offset / (z * z)
