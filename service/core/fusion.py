@@ -208,11 +208,12 @@ def fuse_risk_map(
     # Painting in ascending cost order leaves every pixel with the largest C_i of the masks covering it.
     for index in sorted(range(len(masks)), key=lambda i: breakdown[i].total):
         cost.masked_fill_(masks[index], breakdown[index].total)
-    for hazard, mask, scored in zip(hazards, masks, breakdown if weights.halo_m > 0 else []):
-        contextual = min(weights.alpha_vlm * scored.vlm_score, weights.c_max)
-        confirmed = hazard.depth_m is not None and hazard.depth_m >= weights.halo_min_depth_m
-        if confirmed and hazard.ground_scale is not None and scored.bbox is not None and contextual > 0:
-            _raise_halo(cost, mask, scored.bbox, hazard.ground_scale, weights.halo_m, contextual)
+    if weights.halo_m > 0:
+        for hazard, mask, scored in zip(hazards, masks, breakdown):
+            contextual = min(weights.alpha_vlm * scored.vlm_score, weights.c_max)
+            confirmed = hazard.depth_m is not None and hazard.depth_m >= weights.halo_min_depth_m
+            if confirmed and hazard.ground_scale is not None and scored.bbox is not None and contextual > 0:
+                _raise_halo(cost, mask, scored.bbox, hazard.ground_scale, weights.halo_m, contextual)
     return RiskMap(cost=cost, max_cost=weights.c_max, hazards=breakdown)
 
 
