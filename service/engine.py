@@ -15,6 +15,7 @@ import torch
 from service.backends.base import DepthEstimator, MetricDepth, Reasoner, Reasoning, RemoteReasoner, Segmenter
 from service.backends.classical import ClassicalSegmenter
 from service.backends.heuristic import HeuristicReasoner
+from service.backends.road_surface import off_road_mask
 from service.core.camera import Intrinsics
 from service.core.fusion import FusionWeights, Hazard, HazardBreakdown, fuse_risk_map
 from service.core.planner import Planner, PlanRequest, PlanResult
@@ -99,6 +100,18 @@ class RiskmapOutcome:
     unlocalized: list[str]
     obstacles: list[StandingObstacle]
     """Segments that stand above the road, located from depth (none without metric depth)."""
+    road: OffRoad | None
+    """What the map marks off the road surface; None when the road's edges are not looked for."""
+
+
+@dataclass(frozen=True)
+class OffRoad:
+    seen: bool
+    """Whether a road was seen just ahead of the bike; without one nothing is marked off it."""
+    ratio: float
+    """Share of the frame's pixels marked off the road surface."""
+    cost: float
+    """What each of them costs at least."""
 
 
 def _ground_scale(depth: MetricDepth | None, mask: np.ndarray) -> tuple[float, float] | None:
@@ -121,6 +134,7 @@ class DeviceEngine:
         self.reasoner = build_local_reasoner(settings)
         self.segmenter = build_segmenter(settings, device)
         self.depth_estimator = build_depth_estimator(settings, device)
+        self.finds_road = settings.road_surface == "classical"
 
     def handlers(self) -> dict[str, BatchHandler]:
         handlers: dict[str, BatchHandler] = {"plan": self.plan, "riskmap": self.riskmap}
@@ -181,7 +195,12 @@ class DeviceEngine:
             )
             for segment, estimate in zip(segments, estimates)
         ]
-        fused = fuse_risk_map(hazards, height, width, job.weights, device=self.device)
+        off_road = off_road_mask(job.frame) if self.finds_road else None
+        road = None
+        if self.finds_road:
+            ratio = 0.0 if off_road is None else float(off_road.mean())
+            road = OffRoad(off_road is not None, ratio, min(job.weights.off_road, job.weights.c_max))
+        fused = fuse_risk_map(hazards, height, width, job.weights, device=self.device, off_road=off_road)
         return RiskmapOutcome(
             cost=fused.cost.cpu().numpy(),
             max_cost=fused.max_cost,
@@ -191,4 +210,5 @@ class DeviceEngine:
             obstacles=[]
             if depth is None or depth.geometry is None
             else standing_obstacles(depth.geometry, [(segment.label, segment.mask) for segment in segments]),
+            road=road,
         )

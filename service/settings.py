@@ -60,6 +60,9 @@ class Settings(BaseSettings):
     """Local directory of a Grounding DINO checkpoint (transformers format)."""
     sam_path: str | None = None
     """Local directory of a SAM checkpoint (transformers format)."""
+    road_surface: Literal["classical", "none"] = "classical"
+    """``classical``: the embedded classical-CV colour rule finds where the road ends, and a pixel off it costs
+    ``FusionWeights.off_road`` (service/backends/road_surface.py); ``none``: the road's edges are not looked for."""
     depth: Literal["provided", "depth-anything", "none"] = "provided"
     """``provided``: a depth image sent with /riskmap; ``depth-anything``: estimated from the frame when none is
     sent; ``none``: depth unknown (its factor is 0)."""

@@ -59,6 +59,9 @@ class Frame:
     """(H, W) int16: 0 for no hazard, i + 1 where the pixel sees ``world.hazards[i]``."""
     extrinsics: Extrinsics
     intrinsics: Intrinsics
+    off_road: np.ndarray | None = None
+    """(H, W) bool: the pixels that see the ground beyond the asphalt's edges (shoulder, verge); None where the
+    world does not say."""
 
 
 @dataclass(frozen=True)
@@ -192,7 +195,10 @@ class Renderer:
         band = slice(int(seen[0]) if seen.size else self.height, None)
         grain, wear, shadow = self._texture(appearance, gx[band], gy[band])
         colour = np.zeros((3, self.height, self.width), dtype=np.float32)
-        colour[:, band] = self._ground_colour(world.road, appearance, gx[band], gy[band], depth[band], grain, wear)
+        off_road = np.zeros(depth.shape, dtype=bool)
+        colour[:, band], off_road[band] = self._ground_colour(
+            world.road, appearance, gx[band], gy[band], depth[band], grain, wear
+        )
         instances = np.zeros(depth.shape, dtype=np.int16)
         windows = self._windows(world.hazards, extrinsics) if world.hazards else []
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
@@ -214,7 +220,7 @@ class Renderer:
         if jpeg:
             _, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, appearance.jpeg_quality])
             image = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
-        return Frame(image, depth, instances, extrinsics, self.intrinsics)
+        return Frame(image, depth, instances, extrinsics, self.intrinsics, off_road & (depth > 0))
 
     def _ground_colour(
         self,
@@ -225,8 +231,9 @@ class Renderer:
         depth: np.ndarray,
         grain: np.ndarray,
         wear: np.ndarray,
-    ) -> np.ndarray:
-        """Unlit (3, H, W) colour of the flat ground: textured asphalt, lane paint, shoulders and grass."""
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Unlit (3, H, W) colour of the flat ground (textured asphalt, lane paint, shoulders and grass), and
+        where it lies beyond the asphalt's edges."""
         # Fade the fine grain once a pixel covers more than a texture cell, so distant asphalt does not sparkle.
         detail = np.minimum(TEXTURE_CELL_M * self.intrinsics.fy * self.mount.height / (depth * depth + 1e-6), 1.0)
         grey = appearance.asphalt_tone * (
@@ -245,7 +252,7 @@ class Renderer:
             ground = grey * _ASPHALT_TINT[channel]
             ground += (verge * roughness - ground) * off_road
             channels.append(ground + (_PAINT[channel] - ground) * paint)
-        return np.stack(channels)
+        return np.stack(channels), off_road
 
     def _texture(self, appearance: Appearance, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, ...]:
         """Grain, wear and shadow fields sampled (bilinear, wrapping) at world points."""

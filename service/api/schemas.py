@@ -116,6 +116,16 @@ class StandingFootprint(ResponseModel):
     radius: float = Field(description="metres")
 
 
+class RoadSurfaceUsed(ResponseModel):
+    """Where the map says the road ends (ARAS_ROAD_SURFACE): every pixel marked off the road surface costs at least
+    ``off_road_cost``."""
+
+    source: str = Field(description="How the road was found: classical-cv (a colour rule, not a learned model).")
+    seen: bool = Field(description="Whether a road was seen just ahead of the bike; if not, nothing is marked.")
+    off_road_ratio: float = Field(description="Share of the frame's pixels marked off the road surface.")
+    off_road_cost: float
+
+
 class RiskmapResponse(ResponseModel):
     riskmap_id: str
     width: int
@@ -126,6 +136,7 @@ class RiskmapResponse(ResponseModel):
     segmenter: str
     hazards: list[HazardFactors]
     obstacles: list[StandingFootprint]
+    road: RoadSurfaceUsed | None = Field(description="null when ARAS_ROAD_SURFACE=none: the road is not looked for.")
     reason: ReasonUsed
     latency_ms: float
 

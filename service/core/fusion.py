@@ -6,7 +6,8 @@ Inside hazard i's mask ``M_i``::
 
 clipped to ``[0, C_max]``; ``C_risk = max_i C_i``. Ours beyond the paper: the contextual term of a hazard that
 depth confirms also reaches past its mask, ``α_vlm·c_vlm_i·(1 − r/r_halo)`` at ``r`` metres of road from it
-(``FusionWeights.halo_m``); elsewhere the cost is 0.
+(``FusionWeights.halo_m``), and a pixel known to lie off the road surface costs at least ``C_off``
+(``FusionWeights.off_road``); elsewhere the cost is 0.
 """
 
 from __future__ import annotations
@@ -52,6 +53,12 @@ class FusionWeights:
     appearance-only finding would multiply its false alarms: gravel is falsely found at lane paint and the road's
     edge, and haloes there pushed the bike across the road in paper scenario 2."""
 
+    off_road: float = 1.0
+    """Cost of a pixel known to lie off the road surface (a shoulder, a verge): below what a pothole scores with
+    the defaults, so that passing a hole on the shoulder stays possible when the road leaves no other way, but
+    enough that the planner keeps to the asphalt when it does. It is no contextual term, so the w/o-VLM ablation
+    keeps it."""
+
     def __post_init__(self) -> None:
         require_finite_fields(self, "fusion")
         if self.depth_ref_m <= 0:
@@ -60,6 +67,8 @@ class FusionWeights:
             raise InputError("fusion.c_max", "must be > 0")
         if self.halo_m < 0:
             raise InputError("fusion.halo_m", "must be >= 0")
+        if self.off_road < 0:
+            raise InputError("fusion.off_road", "must be >= 0")
 
     def without_vlm(self) -> FusionWeights:
         """The paper's "w/o VLM" ablation: the contextual term switched off."""
@@ -188,26 +197,26 @@ def fuse_risk_map(
     width: int,
     weights: FusionWeights = FusionWeights(),
     device: torch.device | str = "cpu",
+    off_road: torch.Tensor | np.ndarray | None = None,
 ) -> RiskMap:
-    """Fuse hazards into the per-pixel risk map ``C_risk`` (H, W) and a per-hazard breakdown."""
+    """Fuse hazards into the per-pixel risk map ``C_risk`` (H, W) and a per-hazard breakdown; ``off_road`` (H, W)
+    marks the pixels known to lie off the road surface, None when that is not known."""
     if height <= 0 or width <= 0:
         raise InputError("image", f"image size must be positive, got {width}x{height}")
-    masks: list[torch.Tensor] = []
-    for index, hazard in enumerate(hazards):
-        mask = torch.as_tensor(hazard.mask, device=device)
-        if tuple(mask.shape) != (height, width):
-            raise InputError(
-                f"hazards[{index}].mask", f"shape {list(mask.shape)} does not match the image {[height, width]}"
-            )
-        masks.append(mask if mask.dtype == torch.bool else mask != 0)
+    masks = [
+        _frame_mask(f"hazards[{index}].mask", hazard.mask, height, width, device)
+        for index, hazard in enumerate(hazards)
+    ]
     cost = torch.zeros((height, width), dtype=torch.float32, device=device)
-    if not masks:
-        return RiskMap(cost=cost, max_cost=weights.c_max, hazards=[])
-    stats = _mask_stats(torch.stack(masks))
+    stats = _mask_stats(torch.stack(masks)) if masks else []
     breakdown = [_score(i, h, stat, height * width, weights) for i, (h, stat) in enumerate(zip(hazards, stats))]
     # Painting in ascending cost order leaves every pixel with the largest C_i of the masks covering it.
     for index in sorted(range(len(masks)), key=lambda i: breakdown[i].total):
         cost.masked_fill_(masks[index], breakdown[index].total)
+    if off_road is not None:
+        floor = min(weights.off_road, weights.c_max)
+        outside = _frame_mask("off_road", off_road, height, width, device)
+        cost.masked_fill_(outside & (cost < floor), floor)
     if weights.halo_m > 0:
         for hazard, mask, scored in zip(hazards, masks, breakdown):
             contextual = min(weights.alpha_vlm * scored.vlm_score, weights.c_max)
@@ -215,6 +224,16 @@ def fuse_risk_map(
             if confirmed and hazard.ground_scale is not None and scored.bbox is not None and contextual > 0:
                 _raise_halo(cost, mask, scored.bbox, hazard.ground_scale, weights.halo_m, contextual)
     return RiskMap(cost=cost, max_cost=weights.c_max, hazards=breakdown)
+
+
+def _frame_mask(
+    field: str, mask: torch.Tensor | np.ndarray, height: int, width: int, device: torch.device | str
+) -> torch.Tensor:
+    """``mask`` as a boolean tensor on ``device``, checked to be frame-sized."""
+    tensor = torch.as_tensor(mask, device=device)
+    if tuple(tensor.shape) != (height, width):
+        raise InputError(field, f"shape {list(tensor.shape)} does not match the image {[height, width]}")
+    return tensor if tensor.dtype == torch.bool else tensor != 0
 
 
 _MAX_STRETCHED_ROWS = 4096

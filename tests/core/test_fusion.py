@@ -154,3 +154,25 @@ def test_the_halo_follows_the_road_scale_and_is_for_confirmed_hazards_and_the_co
         assert cost[20, 36] == 0.0 and cost[20, 30] > 0.0
     with pytest.raises(InputError):
         FusionWeights(halo_m=-1.0)
+
+
+def test_off_road_pixels_cost_at_least_the_off_road_weight_and_hazards_keep_their_larger_cost():
+    weights = FusionWeights(off_road=1.0)
+    off_road = _box(0, 0, H, 5)
+    cheap, dear = Hazard("cheap", _box(2, 3, 4, 8), 0.0, 0.2), Hazard("dear", _box(6, 2, 8, 9), 1.0, 1.0)
+    risk = fuse_risk_map([cheap, dear], H, W, weights, off_road=off_road)
+    cheap_total, dear_total = (h.total for h in risk.hazards)
+    assert cheap_total < weights.off_road < dear_total
+    cost = risk.cost.numpy()
+    assert cost[2, 3] == pytest.approx(weights.off_road) and cost[2, 6] == pytest.approx(cheap_total)  # the floor
+    assert cost[6, 2] == pytest.approx(dear_total) and cost[6, 7] == pytest.approx(dear_total)
+    assert cost[0, 4] == pytest.approx(weights.off_road) and cost[0, 5] == 0.0  # the road itself costs nothing
+    assert fuse_risk_map([], H, W, weights.without_vlm(), off_road=off_road).cost[0, 0] == pytest.approx(1.0)
+
+
+def test_a_bad_off_road_mask_or_weight_names_the_field():
+    with pytest.raises(InputError) as error:
+        fuse_risk_map([], H, W, off_road=np.zeros((H, W + 1), bool))
+    assert error.value.field == "off_road"
+    with pytest.raises(InputError, match=r"fusion\.off_road"):
+        FusionWeights(off_road=-1.0)

@@ -92,6 +92,7 @@ def test_riskmap_png_decodes_to_the_frame_and_marks_the_pothole(live_server: Liv
     assert cost[inside].mean() == pytest.approx(pothole["total"], rel=0.05)
     assert cost[~inside].max() <= cost[inside].max()
     assert body["reason"]["source"] == "reasoner" and body["segmenter"] == "classical-cv"
+    assert body["road"] == {"source": "classical-cv", "seen": True, "off_road_ratio": 0.0, "off_road_cost": 1.0}
 
     raw = live_server.client.post("/riskmap", **_form(sample), headers={"Accept": "image/png"})
     assert raw.headers["content-type"] == "image/png" and raw.headers["x-riskmap-id"]

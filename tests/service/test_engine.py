@@ -89,3 +89,27 @@ def test_the_known_hazards_are_mapped_even_when_the_reasoner_names_none(engine: 
     assert [hazard.label for hazard in outcome.hazards] == ["pothole"]
     assert outcome.hazards[0].vlm_score == 0.0  # found, not named: no contextual term
     assert outcome.unlocalized == []  # only what the reasoner named can be unlocalized
+
+
+def _with_a_verge(frame: np.ndarray) -> np.ndarray:
+    """The frame with grass over the right quarter of the ground: the road ends there."""
+    verged = frame.copy()
+    verged[200:, 480:] = (55, 112, 66)
+    return verged
+
+
+def test_pixels_off_the_road_cost_the_off_road_weight_and_the_hazard_stays_dearer(engine: DeviceEngine):
+    job = RiskmapJob(
+        _with_a_verge(FRAME), [LabelledRisk("pothole", 0.7)], FusionWeights(), SCENE.depth, SCENE.intrinsics
+    )
+    (outcome,) = engine.riskmap([job])
+    assert outcome.road is not None and outcome.road.seen and outcome.road.cost == FusionWeights().off_road
+    assert outcome.road.ratio == pytest.approx((360 - 200) * (640 - 480) / (360 * 640), rel=0.1)
+    assert outcome.cost[300, 600] == pytest.approx(FusionWeights().off_road) and outcome.cost[300, 300] == 0.0
+    assert outcome.hazards[0].total > FusionWeights().off_road
+
+
+def test_the_road_surface_can_be_switched_off():
+    job = RiskmapJob(_with_a_verge(FRAME), [], FusionWeights(), None, None)
+    (outcome,) = DeviceEngine("cpu", Settings(road_surface="none")).riskmap([job])
+    assert outcome.road is None and not outcome.cost.any()

@@ -23,9 +23,11 @@ from service.api.schemas import (
     HazardIn,
     ReasonUsed,
     RiskmapResponse,
+    RoadSurfaceUsed,
     StandingFootprint,
     json_response,
 )
+from service.backends import road_surface
 from service.backends.base import ReasonedHazard
 from service.core.camera import Intrinsics
 from service.imaging import decode_depth, decode_image, encode_png16, heat_overlay
@@ -112,6 +114,14 @@ def _response(answer: RiskmapAnswer, segmenter: str, started: float) -> RiskmapR
         segmenter=segmenter,
         hazards=factors,
         obstacles=[StandingFootprint(**asdict(obstacle)) for obstacle in outcome.obstacles],
+        road=None
+        if outcome.road is None
+        else RoadSurfaceUsed(
+            source=road_surface.SOURCE,
+            seen=outcome.road.seen,
+            off_road_ratio=outcome.road.ratio,
+            off_road_cost=outcome.road.cost,
+        ),
         reason=ReasonUsed(
             source=summary.source,
             model=summary.model,
