@@ -20,6 +20,12 @@ def _loop_arguments(parser: argparse.ArgumentParser) -> None:
         "--riskmap-every", type=int, default=1, help="a new risk map every K control steps (default: 1, every step)"
     )
     parser.add_argument(
+        "--sequential",
+        action="store_true",
+        help="plan every step on its own frame's risk map, waiting for it (default: plan on the previous frame's "
+        "map while this frame's is made)",
+    )
+    parser.add_argument(
         "--jobs",
         type=_positive_int,
         default=1,
@@ -40,7 +46,7 @@ def _loop_settings(args: argparse.Namespace) -> LoopSettings:
 
     if args.riskmap_every < 1:
         raise SystemExit("aras: --riskmap-every must be >= 1")
-    return LoopSettings(riskmap_every=args.riskmap_every)
+    return LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -1,17 +1,21 @@
-"""Running the app: ``aras serve`` under uvicorn, in a background thread (demo, tests), and ``aras openapi`` to
-regenerate the checked-in spec."""
+"""Running the app: ``aras serve`` under uvicorn, in a background thread (tests) or its own process (the
+simulator, benchmarks), and ``aras openapi`` to regenerate the checked-in spec."""
 
 from __future__ import annotations
 
 import json
+import os
 import socket
+import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
+import httpx
 from fastapi import FastAPI
 
 from service.app import create_app
@@ -89,3 +93,45 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as sock:
         sock.bind((host, 0))
         return sock.getsockname()[1]
+
+
+STARTUP_TIMEOUT_S = 120.0
+
+
+@dataclass(frozen=True)
+class Served:
+    url: str
+    pid: int | None
+    """The server's process id when this benchmark started it (its memory can then be read), else None."""
+
+
+@contextmanager
+def serving_in_process(url: str | None = None, env: Mapping[str, str] | None = None, nice: int = 0) -> Iterator[Served]:
+    """``aras serve`` in its own process on a loopback port (so that a client's work does not share the server's
+    interpreter), or the service already running at ``url``. Yields once ``/readyz`` answers 200; a process it
+    started is terminated on exit. ``env`` adds ARAS_* settings for that process; ``nice`` lowers its CPU priority,
+    so that a load generator sharing the machine is not the one starved when the server saturates it."""
+    if url is not None:
+        yield Served(url.rstrip("/"), None)
+        return
+    port = free_port()
+    environment = {**os.environ, "ARAS_LOG_LEVEL": "warning", **(env or {}), "ARAS_PORT": str(port)}
+    lower = (lambda: os.nice(nice)) if nice else None
+    process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=environment, preexec_fn=lower)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        with httpx.Client(base_url=base) as client:
+            while True:
+                try:
+                    if client.get("/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if process.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("aras serve did not become ready")
+                time.sleep(0.1)
+        yield Served(base, process.pid)
+    finally:
+        process.terminate()
+        process.wait(timeout=30)

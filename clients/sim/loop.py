@@ -39,6 +39,10 @@ class LoopSettings:
     """The control step: 20 Hz, what the closed loop must sustain to drive a real bike."""
     riskmap_every: int = 1
     """A new risk map every k control steps; /plan runs every step on the latest one."""
+    pipeline: bool = True
+    """/riskmap of this step's frame is made while /plan plans this step on the latest map already made (the
+    previous frame's, 50 ms older, sampled in that frame's camera), as a bike's perception and planning would run
+    side by side; False: every step waits for its own frame's map before planning."""
     scene_s: float = 2.0
     """The client's notion of a scene: /reason is asked once per scene (the service caches it)."""
     max_time_s: float = 20.0
@@ -228,13 +232,15 @@ class ClosedLoop:
 
         rows: list[tuple[float, ...]] = []
         riskmap: dict[str, Any] | None = None
-        riskmap_id: str | None = None
         map_frame: Frame | None = None
         steer_rate: float | None = None
         steps = math.ceil(settings.max_time_s / settings.dt_s)
         started = time.perf_counter()
         state, frame, uploads = observation(environment.state(), 0)
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-environment") as ahead:
+        with (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-environment") as ahead,
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-riskmap") as mapper,
+        ):
             for step in range(steps):
                 t = step * settings.dt_s
                 # A rider acts on a recommendation only after the reaction delay, so the next state and its frame
@@ -242,18 +248,23 @@ class ClosedLoop:
                 # The random draws keep their order (the rider's, the bike's, the camera's), so results do not
                 # change with the overlap.
                 upcoming = ahead.submit(advance, rider.apply(t), step + 1) if rider.lags else None
+                mapping = None
                 if uploads is not None:
                     scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
-                    riskmap = self._riskmap(uploads, frame, state, method, scene_id)
-                    riskmap_id, map_frame = riskmap["riskmap_id"], frame
+                    mapping = mapper.submit(self._riskmap, uploads, frame, state, method, scene_id)
+                    if not settings.pipeline or riskmap is None:  # the first plan waits for a map
+                        riskmap, map_frame, mapping = mapping.result(), frame, None
                 # /plan samples the map in the camera of the frame the map was made from.
                 planned_in = map_frame or frame
+                riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
                 body = plan_body(state, environment.goal, planned_in, riskmap_id, desired, steer_rate)
                 answer = self._plan(body)
                 accel, steer_rate = answer["a"], answer["delta_dot"]
                 if self.on_step is not None:
                     self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
                 rider.recommend(t, accel, steer_rate)
+                if mapping is not None:  # the next step plans on this frame's map
+                    riskmap, map_frame = mapping.result(), frame
                 previous_yaw = state.yaw
                 state, frame, uploads = upcoming.result() if upcoming else advance(rider.apply(t), step + 1)
                 yaw_rate = (state.yaw - previous_yaw) / settings.dt_s

@@ -21,18 +21,13 @@ from clients.sim.scenario import Scenario, load_scenario
 
 @contextlib.contextmanager
 def service_url(url: str | None) -> Iterator[str]:
-    """The given service, or one started in this process on the embedded defaults for the run's duration."""
-    if url is not None:
-        yield url.rstrip("/")
-        return
-    from service.app import create_app
-    from service.runtime import tune_allocator
-    from service.server import serving_in_thread
-    from service.settings import Settings
+    """The given service, or ``aras serve`` on the embedded defaults started in its own process for the run's
+    duration: a bike's computer and the server are apart, and the simulator's rendering then shares no interpreter
+    lock with the service."""
+    from service.server import serving_in_process  # the app's modules load only when a service is started
 
-    tune_allocator()
-    with serving_in_thread(create_app(Settings())) as local:
-        yield local
+    with serving_in_process(url) as service:
+        yield service.url
 
 
 def run_sim(

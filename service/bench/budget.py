@@ -29,7 +29,7 @@ from clients.loadtest.payloads import LoadRequest, Payloads, render_shots
 from clients.loadtest.rawhttp import saturate, serialize
 from service.bench.http import median_ms
 from service.bench.planner import HEIGHT, WIDTH, benchmark_hazards, fusion_benchmark
-from service.bench.served import metric_value, served
+from service.bench.served import metric_value
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.core.fusion import fuse_risk_map
 from service.core.planner import BikeState, PlanRequest
@@ -37,6 +37,7 @@ from service.engine import DeviceEngine
 from service.imaging import encode_jpeg
 from service.observability import new_metrics
 from service.pool import PoolSettings, WorkerPool
+from service.server import serving_in_process
 from service.settings import Settings
 from service.synthetic import Pothole, road_frame, road_scene
 
@@ -141,7 +142,7 @@ def _http_figures(url: str | None, requests: int, connections: int, saturate_s: 
     payloads = Payloads(render_shots(8))
     scene = road_scene([Pothole(x=11.0, y=0.0, semi_x=0.8, semi_y=0.6, depth=0.08)])
     synthetic = {"image": ("frame.jpg", encode_jpeg(road_frame(scene)), "image/jpeg")}
-    with served(url) as service, httpx.Client(base_url=service.url, timeout=60.0) as client:
+    with serving_in_process(url) as service, httpx.Client(base_url=service.url, timeout=60.0) as client:
         ids = [
             _post(client, payloads.riskmap(index, payloads.scene_id(index))).raise_for_status().json()["riskmap_id"]
             for index in range(len(payloads.shots))

@@ -13,8 +13,8 @@ from collections.abc import Callable
 
 import httpx
 
-from service.bench.served import served
 from service.imaging import encode_jpeg
+from service.server import serving_in_process
 from service.synthetic import Pothole, road_frame, road_scene
 
 
@@ -34,7 +34,7 @@ def run_http_benchmark(url: str | None = None, requests: int = 300) -> dict[str,
     scene = road_scene([Pothole(x=11.0, y=0.0, semi_x=0.8, semi_y=0.6, depth=0.08)])
     jpeg = encode_jpeg(road_frame(scene))
     k = scene.intrinsics
-    with served(url) as service, httpx.Client(base_url=service.url, timeout=30.0) as client:
+    with serving_in_process(url) as service, httpx.Client(base_url=service.url, timeout=30.0) as client:
 
         def post_frame(path: str, **fields: str) -> httpx.Response:
             return client.post(path, files={"image": ("frame.jpg", jpeg, "image/jpeg")}, data={"speed": "10", **fields})

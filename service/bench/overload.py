@@ -22,7 +22,8 @@ from clients.loadtest.payloads import Payloads, render_shots
 from clients.loadtest.runner import client_for
 from clients.loadtest.session import LoadOptions, LoadSession
 from clients.loadtest.step import step_load
-from service.bench.served import memory_kib, served
+from service.bench.served import memory_kib
+from service.server import serving_in_process
 
 MEMORY_SAMPLE_S = 0.5
 SERVER_NICE = 10
@@ -128,7 +129,7 @@ def run_overload(
     """``target_ms`` is the p99 a rate must keep to count as sustainable (and the one checked afterwards)."""
     options = LoadOptions(endpoint=endpoint, rate_rps=start_rps, duration_s=duration_s, target_ms=target_ms)
     load_before = [round(value, 2) for value in os.getloadavg()]
-    with served(url, nice=SERVER_NICE) as service:
+    with serving_in_process(url, nice=SERVER_NICE) as service:
         try:
             report = asyncio.run(_overload(service.url, service.pid, options, sustainable_rps, step_s, after_s))
         except httpx.TransportError as error:

@@ -10,7 +10,7 @@ import httpx
 import pytest
 
 from clients.sim.evaluate import run_eval, table, write_results
-from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, trial_rng
+from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, StepView, trial_rng
 from clients.sim.rider import Rider
 from clients.sim.run import run_sim, service_url
 from clients.sim.scenario import load_scenario
@@ -105,3 +105,21 @@ def test_trials_run_jobs_at_a_time_come_back_in_index_order():
     assert run_trials(drive, 7, jobs=3) == [0, 10, 20, 30, 40, 50, 60]
     with pytest.raises(ValueError, match="jobs"):
         run_trials(drive, 1, jobs=0)
+
+
+@pytest.mark.parametrize("pipeline", [True, False])
+def test_a_pipelined_loop_plans_on_the_previous_frames_map(short_scenario: Path, pipeline: bool):
+    """Pipelined, /riskmap of a frame is made while /plan plans on the map before it; only the first plan waits
+    for its own frame's map. Sequential, every plan has its own frame's map."""
+    views: list[StepView] = []
+    scenario = load_scenario(short_scenario)
+    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+        loop = ClosedLoop(client, LoopSettings(max_time_s=1.0, pipeline=pipeline), on_step=views.append)
+        loop.run(scenario, 0, "full")
+    ids = [view.plan_request["riskmap_id"] for view in views]
+    assert len(ids) == 20 and all(
+        view.riskmap is not None and view.riskmap["riskmap_id"] == i for view, i in zip(views, ids)
+    )
+    fresh = [ids[k] != ids[k - 1] for k in range(1, len(ids))]
+    assert fresh == ([False] + [True] * 18 if pipeline else [True] * 19)
+    assert views[1].frame is views[0].frame if pipeline else views[1].frame is not views[0].frame
