@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from service.backends.base import MetricDepth
+from service.core.masks import component_window
 
 
 @dataclass(frozen=True)
@@ -70,12 +71,15 @@ def find_depressions(depth: MetricDepth, params: ReliefParams = ReliefParams()) 
     for index in range(1, count):
         if stats[index, cv2.CC_STAT_AREA] < params.min_pixels:
             continue
-        mask = labels == index
-        if not seeds[mask].any():
+        window = component_window(stats[index])
+        inside = labels[window] == index
+        if not seeds[window][inside].any():
             continue
-        area = float(pixel_area[mask].sum())
+        area = float(pixel_area[window][inside].sum())
         if area < params.min_area_m2:
             continue
-        deepest = float(np.quantile(dip_np[mask], 0.95))
+        deepest = float(np.quantile(dip_np[window][inside], 0.95))
+        mask = np.zeros(labels.shape, dtype=bool)
+        mask[window] = inside
         found.append(Depression(mask, deepest, area, min(deepest / params.full_dip_m, 1.0)))
     return found

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from service.core.errors import InputError, require_finite, require_finite_fields
+from service.core.masks import Window, bounding_window
 
 
 @dataclass(frozen=True)
@@ -138,25 +139,20 @@ def _unit_interval(field: str, value: float) -> float:
 @dataclass(frozen=True)
 class _MaskStats:
     pixels: int
-    bbox: tuple[int, int, int, int] | None
+    window: Window | None
 
+    @classmethod
+    def of(cls, mask: torch.Tensor) -> _MaskStats:
+        window = bounding_window(mask)
+        return cls(0 if window is None else int(mask[window].sum()), window)
 
-def _mask_stats(masks: torch.Tensor) -> list[_MaskStats]:
-    """Pixel count and bounding box of each of ``masks (N, H, W)``, in a few batched reductions."""
-    as_bytes = masks.view(torch.uint8)  # byte reductions are far faster than bool ones on CPU
-    rows, cols = as_bytes.amax(dim=2), as_bytes.amax(dim=1)
-    height, width = masks.shape[1:]
-    table = torch.stack(
-        (
-            as_bytes.sum(dim=(1, 2), dtype=torch.int64),
-            cols.argmax(dim=1),
-            rows.argmax(dim=1),
-            width - 1 - cols.flip(1).argmax(dim=1),
-            height - 1 - rows.flip(1).argmax(dim=1),
-        ),
-        dim=1,
-    ).tolist()
-    return [_MaskStats(row[0], tuple(row[1:]) if row[0] else None) for row in table]  # type: ignore[arg-type]
+    @property
+    def bbox(self) -> tuple[int, int, int, int] | None:
+        """``(u_min, v_min, u_max, v_max)`` inclusive."""
+        if self.window is None:
+            return None
+        rows, cols = self.window
+        return cols.start, rows.start, cols.stop - 1, rows.stop - 1
 
 
 def _score(index: int, hazard: Hazard, stats: _MaskStats, frame_pixels: int, weights: FusionWeights) -> HazardBreakdown:
@@ -208,11 +204,13 @@ def fuse_risk_map(
         for index, hazard in enumerate(hazards)
     ]
     cost = torch.zeros((height, width), dtype=torch.float32, device=device)
-    stats = _mask_stats(torch.stack(masks)) if masks else []
+    stats = [_MaskStats.of(mask) for mask in masks]
     breakdown = [_score(i, h, stat, height * width, weights) for i, (h, stat) in enumerate(zip(hazards, stats))]
     # Painting in ascending cost order leaves every pixel with the largest C_i of the masks covering it.
     for index in sorted(range(len(masks)), key=lambda i: breakdown[i].total):
-        cost.masked_fill_(masks[index], breakdown[index].total)
+        window = stats[index].window
+        if window is not None:
+            cost[window].masked_fill_(masks[index][window], breakdown[index].total)
     if off_road is not None:
         floor = min(weights.off_road, weights.c_max)
         outside = _frame_mask("off_road", off_road, height, width, device)

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 from service.core.camera import Intrinsics, backproject_depth
 from service.core.errors import InputError
+from service.core.masks import Window, bounding_window
 
 
 @dataclass(frozen=True)
@@ -174,14 +175,24 @@ class RoadGeometry:
         """(H, W) metres above the road plane (< 0 below it); computed once, read by every use of the frame."""
         return self.points @ self.plane.normal + self.plane.offset
 
+    def with_depth(self, mask: torch.Tensor | np.ndarray) -> tuple[Window, torch.Tensor] | None:
+        """The window holding a region's (H, W) ``mask`` and, within it, the region's pixels that have depth; None
+        when none do. Work on a region then touches its window, not the frame."""
+        window = bounding_window(mask)
+        if window is None:
+            return None
+        inside = (torch.as_tensor(mask[window]) != 0) & self.valid[window]
+        return (window, inside) if inside.any() else None
+
     def ground_scale(self, mask: torch.Tensor | np.ndarray, intrinsics: Intrinsics) -> tuple[float, float] | None:
         """Pixels per metre of road at a region's median depth ``z``, ``(across, along)`` the view; None when the
-        region has no depth. Across, ``f_x / z``; along, a road row at depth ``z`` lies ``f_y·h/z`` below the
+        region has no depth. Across, ``f_x / z``; along, a road row at depth ``z`` lies ``f_y·h/z²`` below the
         horizon for a camera ``h`` above the road, so it moves ``f_y·h/z²`` per metre."""
-        inside = (torch.as_tensor(mask) != 0) & self.valid
-        if not inside.any() or self.plane.offset <= 0:  # a plane through the camera gives the road no scale
+        region = self.with_depth(mask)
+        if region is None or self.plane.offset <= 0:  # a plane through the camera gives the road no scale
             return None
-        z = float(self.depth[inside].median())
+        window, inside = region
+        z = float(self.depth[window][inside].median())
         return intrinsics.fx / z, intrinsics.fy * self.plane.offset / (z * z)
 
 
@@ -222,13 +233,13 @@ def depths_below_frame_plane(
 ) -> list[DepthEstimate]:
     """Depth of each hazard below the whole frame's road plane: one fit for every hazard, where
     ``estimate_hazard_depths`` fits one per hazard (more robust on a crowned or warped road, and slower)."""
-    below = -geometry.height
     estimates = []
     for mask in masks:
-        inside = (torch.as_tensor(mask) != 0) & geometry.valid
-        if not inside.any():
+        region = geometry.with_depth(mask)
+        if region is None:
             estimates.append(DepthEstimate(None, "no-depth-in-mask"))
             continue
-        depth = max(0.0, float(torch.quantile(below[inside], quantile)))
+        window, inside = region
+        depth = max(0.0, float(torch.quantile(-geometry.height[window][inside], quantile)))
         estimates.append(DepthEstimate(depth, "ok", geometry.plane.inlier_ratio))
     return estimates

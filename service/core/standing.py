@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from service.core.camera import Extrinsics
+from service.core.masks import Window, component_window
 from service.core.road_plane import RoadGeometry
 
 STANDING_HEIGHT_M = 0.15
@@ -60,38 +61,35 @@ def standing_obstacles(geometry: RoadGeometry, segments: Sequence[tuple[str, np.
     height, valid = geometry.height, geometry.valid
     found, claimed = [], torch.zeros_like(valid)
     for label, mask in segments:
-        inside = torch.as_tensor(mask) & valid
-        footprint = _footprint(geometry, label, inside) if inside.any() else None
-        if footprint is not None:
+        region = geometry.with_depth(mask)
+        footprint = None if region is None else _footprint(geometry, label, *region)
+        if region is not None and footprint is not None:
             found.append(footprint)
-            claimed |= inside
+            window, inside = region
+            claimed[window] |= inside
     raised = ((height > _ABOVE_ROAD_M) & valid).numpy().astype(np.uint8)
     _, components, stats, _ = cv2.connectedComponentsWithStats(raised, connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
     largest = [int(i) + 1 for i in np.argsort(-areas)[:MAX_UNLABELLED_GROUPS] if areas[i] >= MIN_UNLABELLED_PIXELS]
     for index in largest:
-        left, top, width, tall = (
-            int(stats[index, key]) for key in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
-        )
-        group = torch.zeros_like(valid)
-        window = (slice(top, top + tall), slice(left, left + width))
-        group[window] = torch.from_numpy(components[window] == index)
-        if (group & claimed).any():  # the rest of a segment's object (its mask rarely covers all of it)
+        window = component_window(stats[index])
+        group = torch.from_numpy(components[window] == index)
+        if (group & claimed[window]).any():  # the rest of a segment's object (its mask rarely covers all of it)
             continue
-        footprint = _footprint(geometry, OBSTACLE_LABEL, group)
+        footprint = _footprint(geometry, OBSTACLE_LABEL, window, group)
         if footprint is not None and footprint.radius <= MAX_UNLABELLED_RADIUS_M:
             found.append(footprint)
     return found
 
 
-def _footprint(geometry: RoadGeometry, label: str, inside: torch.Tensor) -> StandingObstacle | None:
-    """The footprint of the points ``inside`` (a non-empty (H, W) mask of valid pixels), None if they do not
-    stand."""
-    heights = geometry.height[inside]
+def _footprint(geometry: RoadGeometry, label: str, window: Window, inside: torch.Tensor) -> StandingObstacle | None:
+    """The footprint of the points ``inside`` the ``window`` (a non-empty mask of valid pixels), None if they do
+    not stand."""
+    heights = geometry.height[window][inside]
     if float(torch.quantile(heights, 0.9)) < STANDING_HEIGHT_M:
         return None
     above = heights > _ABOVE_ROAD_M
-    base = geometry.points[inside][above] - heights[above, None] * geometry.plane.normal  # dropped onto the plane
+    base = geometry.points[window][inside][above] - heights[above, None] * geometry.plane.normal  # onto the plane
     centre = base.mean(dim=0)
     radius = max(float((base - centre).norm(dim=1).max()), MIN_RADIUS_M)
     return StandingObstacle(label, *(float(value) for value in centre), radius=radius)
