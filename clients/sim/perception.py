@@ -18,6 +18,9 @@ segment on a water-filled pothole is neither a false puddle nor a missed one.
   false-positive rate, the share of the frames where it is absent that still get ``MIN_PIXELS`` predicted pixels.
 * reasoner: recall = present labels whose kinds it all named / present labels; precision = named labels whose kinds
   are all present / named labels (a label that names no known kind is never right), both pooled over frames.
+* road surface (where the road ends, ``ARAS_ROAD_SURFACE``): on the ground in the lower ``NEAR_ROWS`` of each frame
+  (the road within about 15 m, where the next seconds are planned), hazards left out, the share of the asphalt
+  marked off the road and the share of the ground beyond the asphalt's edges found, pooled over frames.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import sys
 from collections import Counter
@@ -40,6 +44,7 @@ from clients.sim.world import Hazard
 from service.backends.base import MetricDepth, Reasoning, Segment, Segmenter
 from service.backends.classical import ClassicalSegmenter, cue_kinds
 from service.backends.heuristic import HeuristicReasoner
+from service.backends.road_surface import off_road_mask
 from service.engine import build_local_reasoner, build_remote_reasoner, build_segmenter
 from service.serving.riskmap import DEFAULT_VOCABULARY
 from service.settings import Settings
@@ -50,7 +55,11 @@ MIN_PIXELS = 20
 LABELS = ("pothole", "water-filled pothole", "puddle", "gravel", "traffic cone", "roadwork sign")
 """Every ground-truth label a scenario can have."""
 
+NEAR_ROWS = 0.6
+"""The lower share of a frame where the road surface is scored."""
+
 ReasonFn = Callable[[np.ndarray, float, float], Reasoning]
+OffRoadFn = Callable[[np.ndarray], np.ndarray | None]
 
 
 @dataclass(frozen=True)
@@ -61,6 +70,8 @@ class Backends:
     reason: ReasonFn
     """(BGR frame, speed m/s, lean rad) -> Reasoning."""
     segmenter: Segmenter
+    off_road: OffRoadFn | None = None
+    """BGR frame -> the pixels off the road surface, or None (no road seen); None when the road is not looked for."""
 
 
 @contextlib.contextmanager
@@ -69,16 +80,20 @@ def configured_backends(settings: Settings | None = None, device: str = "cpu") -
     reasoner is awaited on one event loop kept for the block, so its HTTP client lives as long as the run."""
     settings = settings or Settings()
     segmenter = build_segmenter(settings, device)
+    off_road = off_road_mask if settings.road_surface == "classical" else None
     local = build_local_reasoner(settings)
     if local is not None:
-        yield Backends(local.model, local.reason, segmenter)
+        yield Backends(local.model, local.reason, segmenter, off_road)
         return
     remote = build_remote_reasoner(settings)
     assert remote is not None  # a reasoner is either local or remote
     with asyncio.Runner() as runner:
         try:
             yield Backends(
-                remote.model, lambda frame, speed, lean: runner.run(remote.reason(frame, speed, lean)), segmenter
+                remote.model,
+                lambda frame, speed, lean: runner.run(remote.reason(frame, speed, lean)),
+                segmenter,
+                off_road,
             )
         finally:
             runner.run(remote.aclose())
@@ -91,6 +106,8 @@ class Perception:
     degraded: bool
     segments: list[Segment]
     """Non-empty segments of the named labels and the default vocabulary."""
+    off_road: np.ndarray | None = None
+    """The pixels marked off the road surface; None when the road is not looked for or not seen."""
 
 
 def perceive(backends: Backends, frame: Frame, speed: float, lean: float = 0.0) -> Perception:
@@ -101,7 +118,8 @@ def perceive(backends: Backends, frame: Frame, speed: float, lean: float = 0.0) 
     lowered = {label.lower() for label in named}
     labels = [*named, *(label for label in DEFAULT_VOCABULARY if label not in lowered)]
     segments = backends.segmenter.segment(frame.image, labels, MetricDepth(frame.depth, frame.intrinsics))
-    return Perception(named, reasoning.degraded, [segment for segment in segments if segment.mask.any()])
+    off_road = None if backends.off_road is None else backends.off_road(frame.image)
+    return Perception(named, reasoning.degraded, [segment for segment in segments if segment.mask.any()], off_road)
 
 
 @dataclass(frozen=True)
@@ -168,6 +186,31 @@ class FrameScore:
     wrong: tuple[str, ...]
     """Those of them whose kinds are not all present."""
     degraded: bool
+    road: RoadScore | None = None
+    """None when the road is not looked for, or the frame has no ground truth of it."""
+
+
+@dataclass(frozen=True)
+class RoadScore:
+    """Pixel counts on the near ground of one frame (module docstring: road surface)."""
+
+    asphalt: int
+    asphalt_marked: int
+    """Asphalt pixels marked off the road."""
+    verge: int
+    """Pixels of ground beyond the asphalt's edges."""
+    verge_found: int
+
+
+def score_road(frame: Frame, off_road: np.ndarray | None) -> RoadScore | None:
+    if frame.off_road is None:
+        return None
+    near = np.zeros(frame.off_road.shape, dtype=bool)
+    near[round((1.0 - NEAR_ROWS) * near.shape[0]) :] = True
+    ground = near & (frame.depth > 0) & (frame.instances == 0)
+    marked = np.zeros(near.shape, dtype=bool) if off_road is None else off_road
+    asphalt, verge = ground & ~frame.off_road, ground & frame.off_road
+    return RoadScore(int(asphalt.sum()), int((asphalt & marked).sum()), int(verge.sum()), int((verge & marked).sum()))
 
 
 def score_frame(frame: Frame, hazards: Sequence[Hazard], perception: Perception, distance_m: float) -> FrameScore:
@@ -209,6 +252,19 @@ def score_frame(frame: Frame, hazards: Sequence[Hazard], perception: Perception,
         wrong=tuple(label for label, kinds in names.items() if not kinds or not kinds <= present_kinds),
         degraded=perception.degraded,
     )
+
+
+def _road_summary(scores: Sequence[FrameScore]) -> dict[str, object] | None:
+    roads = [score.road for score in scores if score.road is not None]
+    if not roads:
+        return None
+    asphalt, verge = sum(road.asphalt for road in roads), sum(road.verge for road in roads)
+    return {
+        "frames": len(roads),
+        "near_rows": NEAR_ROWS,
+        "asphalt_marked_off_road": _ratio(sum(road.asphalt_marked for road in roads), asphalt),
+        "verge_found": _ratio(sum(road.verge_found for road in roads), verge),
+    }
 
 
 def _ratio(part: float, whole: float) -> float | None:
@@ -294,7 +350,10 @@ def evaluate_perception(
             trial = scenario.trial(index)
             for viewpoint, frame in approach_frames(scenario, index, distances_m):
                 perception = perceive(backends, frame, trial.start[3])
-                scores.append(score_frame(frame, trial.world.hazards, perception, viewpoint.distance_m))
+                score = score_frame(frame, trial.world.hazards, perception, viewpoint.distance_m)
+                if backends.off_road is not None:
+                    score = dataclasses.replace(score, road=score_road(frame, perception.off_road))
+                scores.append(score)
             if progress:
                 print(f"\r{scenario.name}: trial {index + 1}/{count}", end="", file=sys.stderr, flush=True)
         if progress:
@@ -310,6 +369,7 @@ def evaluate_perception(
         "frames": len(scores),
         "degraded_frames": sum(score.degraded for score in scores),
         "labels": {label: _label_summary(label, scores, distances_m) for label in LABELS},
+        "road_surface": _road_summary(scores),
         "reasoner_naming": {
             "overall": _naming(scores),
             "by_distance": {
@@ -357,6 +417,14 @@ def perception_table(report: dict[str, object]) -> str:
         wrong = ", ".join(f"{label} {count}" for label, count in row["wrongly_named"].items())
         line = f"{name:<22}{row['frames']:>7}{recall:>18}{precision:>18}"
         lines.append(f"{line}  wrongly named: {wrong}" if wrong else line)
+    road = report.get("road_surface")
+    if road:
+        lines += [
+            "",
+            f"road surface, on the ground in the lower {road['near_rows']:.0%} of {road['frames']} frames: "  # type: ignore[index]
+            f"{_cell(road['asphalt_marked_off_road'], '.1%')} of the asphalt marked off the road, "  # type: ignore[index]
+            f"{_cell(road['verge_found'], '.1%')} of the verge found",  # type: ignore[index]
+        ]
     return "\n".join(lines)
 
 

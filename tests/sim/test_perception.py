@@ -103,6 +103,9 @@ def test_the_embedded_defaults_find_the_pothole_near_and_the_counts_add_up(tiny,
     for row in (naming["overall"], *bands):
         assert row["recalled"] <= row["present"] and row["correct"] <= row["named"]
         assert all(row[key] is None or 0.0 <= row[key] <= 1.0 for key in ("recall", "precision"))
+    road = report["road_surface"]
+    assert road["frames"] == report["frames"] and road["asphalt_marked_off_road"] < 0.02 and road["verge_found"] > 0.95
+    assert "of the verge found" in perception_table(report)
 
 
 @pytest.mark.parametrize("name", ["paper-1-small-pothole-in-lane", "water-filled-pothole-beside-puddle"])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from clients.sim.perception import approach_frames
+from clients.sim.perception import NEAR_ROWS, approach_frames, score_road
 from clients.sim.render import Frame, Renderer
 from clients.sim.scenario import load_scenario
 from clients.sim.world import VERTICAL_KINDS
@@ -17,8 +17,6 @@ from service.backends.road_surface import off_road_mask
 from service.core.camera import project_points
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
-NEAR_ROWS = 0.6
-"""The lower part of the frame (the ground within about 15 m) where the bike's next seconds are planned."""
 
 
 def _frame(scenario: str, trial_index: int, ahead_m: float, offset_m: float | None, lean: float = 0.0):
@@ -111,3 +109,14 @@ def test_a_leaned_camera_still_finds_the_near_verge() -> None:
     bottom[-100:] = True
     truth_on = bottom & ground & ~frame.off_road
     assert (found & truth_on).sum() / truth_on.sum() < 0.02
+
+
+def test_the_road_score_counts_the_near_ground_only() -> None:
+    frame, _ = _frame("paper-1-small-pothole-in-lane", 1, 15.0, None)
+    assert frame.off_road is not None
+    perfect, blind = score_road(frame, frame.off_road), score_road(frame, None)
+    assert perfect is not None and blind is not None
+    assert perfect.asphalt_marked == 0 and perfect.verge_found == perfect.verge > 1000
+    assert blind.verge_found == 0 and blind.asphalt == perfect.asphalt
+    near = round((1 - NEAR_ROWS) * frame.off_road.shape[0])
+    assert perfect.verge == int((frame.off_road[near:] & (frame.instances[near:] == 0)).sum())
