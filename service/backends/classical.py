@@ -71,8 +71,8 @@ def _regions(
     if depth is None:
         return [(cue.kind, cue.mask, cue.strength) for cue in find_cues(frame)]
     regions = []
-    for cue in find_cues(frame, cone_min_pixels=_CONE_MIN_PIXELS):
-        if cue.kind == "pothole" or (cue.kind == "traffic cone" and _face_m2(cue, depth) < CONE_MIN_FACE_M2):
+    for cue in find_cues(frame, cone_min_pixels=_CONE_MIN_PIXELS, potholes=False):
+        if cue.kind == "traffic cone" and _face_m2(cue, depth) < CONE_MIN_FACE_M2:
             continue
         regions.append((cue.kind, cue.mask, cue.strength))
     if potholes_wanted:

@@ -96,11 +96,12 @@ def _odd(value: int) -> int:
     return value if value % 2 else value + 1
 
 
-def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None) -> list[Cue]:
+def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None, potholes: bool = True) -> list[Cue]:
     """Every hazard cue in an (H, W, 3) uint8 BGR frame, in KINDS order; deterministic and stateless.
 
     ``cone_min_pixels`` replaces the size floor for traffic cones (in pixels of the image analysed), for a
-    caller that judges their size in metres instead: a cone 20 m ahead is a few dozen pixels."""
+    caller that judges their size in metres instead: a cone 20 m ahead is a few dozen pixels. ``potholes=False``
+    skips the pothole cues, for a caller that finds potholes another way (the other cues stay the same)."""
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
         raise InputError("frame", f"must be a non-empty (H, W, 3) uint8 BGR image, got {frame.dtype} {frame.shape}")
     height, width = frame.shape[:2]
@@ -111,7 +112,7 @@ def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None) -> list[Cue
     scale = _Scale.of(*work.shape[:2])
     blurred = cv2.GaussianBlur(work, (0, 0), scale.blur_sigma)
     top = int(ROAD_TOP * work.shape[0])
-    findings = _surface_findings(work[top:], blurred[top:], scale)
+    findings = _surface_findings(work[top:], blurred[top:], scale, potholes)
     findings = [(kind, np.pad(band, ((top, 0), (0, 0))), strength) for kind, band, strength in findings]
     cone_scale = scale if cone_min_pixels is None else dataclasses.replace(scale, min_area=cone_min_pixels)
     findings += _cone_findings(cv2.cvtColor(blurred, cv2.COLOR_BGR2HSV), cone_scale)
@@ -122,18 +123,21 @@ _Finding = tuple[str, np.ndarray, float]
 """Kind, region mask and strength, in the coordinates of the image analysed."""
 
 
-def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale) -> list[_Finding]:
-    """Potholes, puddles and gravel in the road band (``raw`` and ``blurred`` are the frame's rows below ROAD_TOP)."""
+def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potholes: bool) -> list[_Finding]:
+    """Potholes (if asked), puddles and gravel in the road band (``raw`` and ``blurred`` are the frame's rows below
+    ROAD_TOP)."""
     lab = cv2.cvtColor(blurred, cv2.COLOR_BGR2Lab)
     lightness = lab[..., 0]
     a, b = (lab[..., channel].astype(np.float32) - 128.0 for channel in (1, 2))
     grey = np.hypot(a, b) < _MAX_GREY_CHROMA
     contrast = lightness.astype(np.float32) - _road_level(lightness)
     density = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
-    findings: list[_Finding] = [
-        ("pothole", region, _contrast_strength(contrast, region))
-        for region in _regions((contrast < -_CONTRAST) & grey, scale, drop_top=True)
-    ]
+    findings: list[_Finding] = []
+    if potholes:
+        findings += [
+            ("pothole", region, _contrast_strength(contrast, region))
+            for region in _regions((contrast < -_CONTRAST) & grey, scale, drop_top=True)
+        ]
     bright = (contrast > _CONTRAST) & (grey | (b < _SKY_BLUE))
     findings += [
         ("puddle", region, _contrast_strength(contrast, region))
