@@ -55,10 +55,10 @@ class FusionWeights:
     edge, and haloes there pushed the bike across the road in paper scenario 2."""
 
     off_road: float = 1.0
-    """Cost of a pixel known to lie off the road surface (a shoulder, a verge): below what a pothole scores with
-    the defaults, so that passing a hole on the shoulder stays possible when the road leaves no other way, but
-    enough that the planner keeps to the asphalt when it does. It is no contextual term, so the w/o-VLM ablation
-    keeps it."""
+    """Cost of a pixel known to lie off the road surface (a shoulder, a verge): about what a small pothole scores
+    close up with the defaults (paper scenario 1's: 1.0 without the contextual term, 1.6 with it, from 8 m), so
+    that passing a hole on the shoulder stays possible when the road leaves no other way, but the planner keeps to
+    the asphalt when it does. It is no contextual term, so the w/o-VLM ablation keeps it."""
 
     def __post_init__(self) -> None:
         require_finite_fields(self, "fusion")
