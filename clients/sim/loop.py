@@ -30,7 +30,9 @@ from service.imaging import encode_depth_png, encode_jpeg
 Method = Literal["dwa", "no-vlm", "full"]
 METHODS: tuple[Method, ...] = ("dwa", "no-vlm", "full")
 GOAL_RADIUS_M = 2.0
-"""A trial ends when the bike's reference point comes this close to the goal."""
+"""A trial ends when the bike's reference point comes this close to the goal (the goal is reached), or when it
+crosses the road at the goal's distance along it further off (missed: a bike that missed its goal rides on, it
+does not turn back on the road to reach a point)."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,7 @@ class Environment(Protocol):
     hazards: tuple[Hazard, ...]
     """Ground truth, for the metrics only."""
     road: Road
-    """The road, for the metrics only (the methods are not told where it ends)."""
+    """The road, for the metrics and for where a trial ends (the methods are not told where it ends)."""
     jpeg_quality: int
     """How the camera's frames are compressed for upload."""
     params: BikeParams
@@ -230,6 +232,7 @@ class ClosedLoop:
         def advance(applied: tuple[float, float], step: int) -> tuple[BikeState, Frame, Uploads | None]:
             return observation(environment.step(*applied, settings.dt_s), step)
 
+        goal_s, _ = environment.road.to_road(*environment.goal)
         rows: list[tuple[float, ...]] = []
         riskmap: dict[str, Any] | None = None
         map_frame: Frame | None = None
@@ -280,7 +283,8 @@ class ClosedLoop:
                         state.v * yaw_rate,
                     )
                 )
-                if math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M:
+                at_goal = math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M
+                if at_goal or environment.road.to_road(state.x, state.y)[0] >= goal_s:
                     break
         wall = time.perf_counter() - started
         columns = list(zip(*rows))

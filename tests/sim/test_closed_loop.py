@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -123,3 +124,29 @@ def test_a_pipelined_loop_plans_on_the_previous_frames_map(short_scenario: Path,
     fresh = [ids[k] != ids[k - 1] for k in range(1, len(ids))]
     assert fresh == ([False] + [True] * 18 if pipeline else [True] * 19)
     assert views[1].frame is views[0].frame if pipeline else views[1].frame is not views[0].frame
+
+
+class _RailBike(SimEnvironment):
+    """A bike on rails: it rides straight down the road whatever it is told, its goal 3 m to the side."""
+
+    def __init__(self, trial, rng) -> None:
+        super().__init__(trial, rng)
+        self.goal = (self._state.x + 12.0, self._state.y + 3.0)
+
+    def step(self, accel: float, steer_rate: float, dt: float):
+        self._state = replace(self._state, x=self._state.x + self._state.v * dt)
+        return self._state
+
+
+def test_a_bike_that_misses_its_goal_ends_the_trial_where_it_passes_it(short_scenario: Path):
+    scenario = load_scenario(short_scenario)
+    rng = trial_rng(scenario, 0)
+    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+        outcome = ClosedLoop(client, LoopSettings(max_time_s=8.0)).drive(
+            _RailBike(scenario.trial(0), rng), "dwa", Rider(rng=rng), "rails"
+        )
+    record = outcome.record
+    start_x, speed = record.x[0] - record.v[0] * 0.05, record.v[0]
+    assert not outcome.metrics.goal_reached and outcome.metrics.time_to_goal_s is None
+    assert record.x[-1] >= start_x + 12.0 > record.x[-2]  # it stopped at the goal's line, not at the time limit
+    assert record.t[-1] < 12.0 / speed + 0.1
