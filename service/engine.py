@@ -168,6 +168,15 @@ class DeviceEngine:
             return None, "no-intrinsics"
         return MetricDepth(depth, job.intrinsics), "ok"
 
+    def _off_road(self, job: RiskmapJob) -> tuple[np.ndarray | None, OffRoad | None]:
+        """The pixels off the road surface (None when no road is seen) and what the answer says of them; (None,
+        None) when the road is not looked for."""
+        if not self.finds_road:
+            return None, None
+        mask = off_road_mask(job.frame)
+        ratio = 0.0 if mask is None else float(mask.mean())
+        return mask, OffRoad(mask is not None, ratio, job.weights.off_road_cost)
+
     def _riskmap(self, job: RiskmapJob) -> RiskmapOutcome:
         height, width = job.frame.shape[:2]
         risk_by_label = {hazard.label.lower(): hazard.risk for hazard in job.hazards}
@@ -195,11 +204,7 @@ class DeviceEngine:
             )
             for segment, estimate in zip(segments, estimates)
         ]
-        off_road = off_road_mask(job.frame) if self.finds_road else None
-        road = None
-        if self.finds_road:
-            ratio = 0.0 if off_road is None else float(off_road.mean())
-            road = OffRoad(off_road is not None, ratio, min(job.weights.off_road, job.weights.c_max))
+        off_road, road = self._off_road(job)
         fused = fuse_risk_map(hazards, height, width, job.weights, device=self.device, off_road=off_road)
         return RiskmapOutcome(
             cost=fused.cost.cpu().numpy(),

@@ -7,7 +7,7 @@ Schema (every object rejects unknown fields; lengths in metres, speeds in m/s, a
   (1.0), ``radius_m`` (arc only; > 0 bends left, < 0 right).
 * ``ego``: ``s_m``, ``offset_m`` (road coordinates, below), ``speed_mps``, ``speed_jitter_mps`` (0),
   ``offset_jitter_m`` (0): the start, each trial drawn uniformly within ± the jitters.
-* ``goal``: ``s_m``, ``offset_m``.
+* ``goal``: ``s_m`` (ahead of the start's), ``offset_m``.
 * ``hazards``: list of ``kind`` ("pothole", "puddle", "gravel", "cone", "sign"), ``s_m``, ``offset_m``,
   ``semi_x_m`` (half-length along the road), ``semi_y_m`` (half-width across it), ``yaw_rad`` (0, relative to
   the road's heading at ``s_m``), ``depth_m`` (0; potholes, the bowl's depth at its centre), ``water_filled``
@@ -133,6 +133,13 @@ class Scenario(_Strict):
     trials: int = Field(50, ge=1)
     seed: int = 0
     camera: CameraSpec = CameraSpec()
+
+    @model_validator(mode="after")
+    def _goal_ahead(self) -> Scenario:
+        # A trial ends where the bike passes the goal's distance along the road (clients/sim/loop.py).
+        if self.goal.s_m <= self.ego.s_m:
+            raise ValueError(f"goal.s_m ({self.goal.s_m:g}) must lie ahead of ego.s_m ({self.ego.s_m:g})")
+        return self
 
     def trial(self, index: int) -> Trial:
         """Trial ``index``: the same for the same (seed, index), independent of every other trial."""

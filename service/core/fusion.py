@@ -71,6 +71,11 @@ class FusionWeights:
         if self.off_road < 0:
             raise InputError("fusion.off_road", "must be >= 0")
 
+    @property
+    def off_road_cost(self) -> float:
+        """What a pixel off the road costs at least, within ``[0, C_max]``."""
+        return min(self.off_road, self.c_max)
+
     def without_vlm(self) -> FusionWeights:
         """The paper's "w/o VLM" ablation: the contextual term switched off."""
         return replace(self, alpha_vlm=0.0)
@@ -212,7 +217,7 @@ def fuse_risk_map(
         if window is not None:
             cost[window].masked_fill_(masks[index][window], breakdown[index].total)
     if off_road is not None:
-        floor = min(weights.off_road, weights.c_max)
+        floor = weights.off_road_cost
         outside = _frame_mask("off_road", off_road, height, width, device)
         cost.masked_fill_(outside & (cost < floor), floor)
     if weights.halo_m > 0:

@@ -154,6 +154,7 @@ def test_scenario_round_trips_through_its_schema(tmp_path: Path) -> None:
         (lambda data: data["road"].pop("kind"), "road.kind"),
         (lambda data: data["ego"].update(speed_mps="fast"), "ego.speed_mps"),
         (lambda data: data["hazards"][0].update(wobble=1), "hazards.0.wobble"),
+        (lambda data: data["goal"].update(s_m=data["ego"].get("s_m", 0.0)), "goal.s_m"),
     ],
 )
 def test_bad_scenario_files_name_the_file_and_field(tmp_path: Path, change, field: str) -> None:
