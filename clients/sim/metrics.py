@@ -139,8 +139,7 @@ def _off_road(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, road: Road, bike: B
     u, w = (values.ravel() for values in np.meshgrid(along, np.array([-bike.width / 2, bike.width / 2])))
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     _, offset = road.to_road((x[:, None] + c * u - s * w).ravel(), (y[:, None] + s * u + c * w).ravel())
-    beyond = np.maximum(road.right_edge_m - offset, offset - road.left_edge_m)
-    return max(float(beyond.max(initial=0.0)), 0.0)
+    return max(float(road.past_edge_m(offset).max(initial=0.0)), 0.0)
 
 
 def trial_metrics(record: TrialRecord, bike: BikeParams) -> TrialMetrics:

@@ -241,7 +241,7 @@ class Renderer:
         )
         s, offset = road.to_road(gx, gy)
         from_right = offset - road.right_edge_m
-        beyond = np.maximum(-from_right, from_right - road.width_m)
+        beyond = road.past_edge_m(offset)
         on_verge = beyond >= road.shoulder_m
         off_road = beyond > 0
         roughness = 0.85 + 0.3 * grain

@@ -50,6 +50,11 @@ class Road:
     def left_edge_m(self) -> float:
         return self.right_edge_m + self.width_m
 
+    def past_edge_m(self, offset: np.ndarray | float) -> np.ndarray:
+        """How far road offsets lie beyond the asphalt's nearer edge (shoulder, then verge); <= 0 on the asphalt."""
+        from_right = np.asarray(offset) - self.right_edge_m
+        return np.maximum(-from_right, from_right - self.width_m)
+
     def centerline(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World ``(x, y, heading)`` of the reference line at arc length ``s``."""
         s = np.asarray(s, dtype=np.float64)
