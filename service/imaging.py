@@ -221,11 +221,18 @@ def _require_2d(name: str, array: np.ndarray) -> None:
         raise ValueError(f"{name} must be a non-empty 2-D array, got shape {array.shape}")
 
 
+def _rounded_uint16(values: np.ndarray) -> np.ndarray:
+    """A float64 array (consumed: worked on in place, which is most of the speed) clipped to [0, 65535] and
+    rounded to the nearest whole number."""
+    return np.rint(np.clip(values, 0.0, 65535.0, out=values), out=values).astype(np.uint16)
+
+
 def encode_depth_png(depth_m: np.ndarray) -> bytes:
     """The inverse of decode_depth: metres to millimetres, clipped to [0, 65535]; NaN and <= 0 become missing."""
     _require_2d("depth_m", depth_m)
-    millimetres = np.nan_to_num(np.asarray(depth_m, dtype=np.float64) * 1000.0, nan=0.0, posinf=65535.0)
-    return _encode_png(np.clip(np.rint(millimetres), 0, 65535).astype(np.uint16))
+    millimetres = np.asarray(depth_m, dtype=np.float64) * 1000.0
+    np.nan_to_num(millimetres, copy=False, nan=0.0, posinf=65535.0)
+    return _encode_png(_rounded_uint16(millimetres))
 
 
 def _require_max_cost(max_cost: float) -> None:
@@ -240,8 +247,7 @@ def encode_png16(cost: np.ndarray, max_cost: float) -> bytes:
     """
     _require_2d("cost", cost)
     _require_max_cost(max_cost)
-    scaled = np.clip(np.asarray(cost, dtype=np.float64) / max_cost, 0.0, 1.0) * 65535.0
-    return _encode_png(np.rint(scaled).astype(np.uint16))
+    return _encode_png(_rounded_uint16(np.asarray(cost, dtype=np.float64) * (65535.0 / max_cost)))
 
 
 def decode_png16(data: bytes, max_cost: float) -> np.ndarray:

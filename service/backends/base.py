@@ -61,7 +61,7 @@ class MetricDepth:
 
     @functools.cached_property
     def geometry(self) -> RoadGeometry | None:
-        """The frame's points and road plane, fitted once for every stage that needs them."""
+        """The frame's road plane and the depth it was fitted to, computed once for every stage that needs them."""
         return road_geometry(self.depth, self.intrinsics)
 
 

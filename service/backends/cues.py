@@ -128,8 +128,8 @@ def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potho
     ROAD_TOP)."""
     lab = cv2.cvtColor(blurred, cv2.COLOR_BGR2Lab)
     lightness = lab[..., 0]
-    a, b = (lab[..., channel].astype(np.float32) - 128.0 for channel in (1, 2))
-    grey = np.hypot(a, b) < _MAX_GREY_CHROMA
+    a, b = (lab[..., channel].astype(np.int32) - 128 for channel in (1, 2))
+    grey = a * a + b * b < _MAX_GREY_CHROMA**2  # chroma below the bound, in integers (a and b are whole levels)
     contrast = lightness.astype(np.float32) - _road_level(lightness)
     density = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
     findings: list[_Finding] = []
@@ -150,10 +150,10 @@ def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potho
 
 
 def _cone_findings(hsv: np.ndarray, scale: _Scale) -> list[_Finding]:
-    hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    orange = ((hue <= 22) | (hue >= 170)) & (saturation >= _CONE_MIN_SATURATION) & (value >= _CONE_MIN_VALUE)
+    floor = (_CONE_MIN_SATURATION, _CONE_MIN_VALUE)  # and hue in 0..22 or 170..179 (OpenCV's 8-bit hue scale)
+    orange = (cv2.inRange(hsv, (0, *floor), (22, 255, 255)) | cv2.inRange(hsv, (170, *floor), (179, 255, 255))) > 0
     return [
-        ("traffic cone", region, float(saturation[region].mean()) / 255.0)
+        ("traffic cone", region, float(hsv[..., 1][region].mean()) / 255.0)
         for region in _regions(orange, scale, drop_top=False)
     ]
 
@@ -164,7 +164,10 @@ def _road_level(lightness: np.ndarray) -> np.ndarray:
     Rows, not a 2-D window, so that perspective (haze and sheen rising towards the horizon) is followed and the
     sky above the horizon cannot leak into the level of the road below it.
     """
-    return np.median(lightness, axis=1, keepdims=True).astype(np.float32)
+    ordered = np.sort(lightness, axis=1, kind="stable")  # a radix sort for 8-bit levels, unlike np.median's
+    width = lightness.shape[1]
+    middle = (ordered[:, (width - 1) // 2].astype(np.float32) + ordered[:, width // 2]) / 2
+    return middle[:, None]
 
 
 def _texture_density(lightness: np.ndarray, window: int) -> np.ndarray:
@@ -173,9 +176,9 @@ def _texture_density(lightness: np.ndarray, window: int) -> np.ndarray:
     Texture is a Laplacian far above the road's typical (noise) response, away from strong edges: a pothole's
     rim or the horizon also has a high Laplacian, but along a line, and a coarse gradient that texture lacks.
     """
-    fine = cv2.GaussianBlur(lightness, (3, 3), 0).astype(np.float32)
-    response = np.abs(cv2.Laplacian(fine, cv2.CV_32F))
-    busy = response > max(4.0 * float(np.median(response)), 8.0)
+    fine = cv2.GaussianBlur(lightness, (3, 3), 0)
+    response = np.abs(cv2.Laplacian(fine, cv2.CV_16S))  # whole numbers: the 3x3 Laplacian of whole levels
+    busy = response > max(4.0 * _median_count(response), 8.0)
     sigma = window / 2
     coarse = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), sigma)
     # Sobel's 3x3 kernel is 8x the derivative; a step of _CONTRAST levels peaks at _CONTRAST / (σ√(2π)).
@@ -184,16 +187,24 @@ def _texture_density(lightness: np.ndarray, window: int) -> np.ndarray:
     return cv2.blur((busy & ~edge).astype(np.float32), (window, window))
 
 
+def _median_count(values: np.ndarray) -> float:
+    """The median of non-negative whole numbers, by counting them: np.median's answer, several times faster."""
+    at_most = np.cumsum(np.bincount(values.ravel()))
+    middle = [int(np.searchsorted(at_most, rank, side="right")) for rank in ((values.size - 1) // 2, values.size // 2)]
+    return sum(middle) / 2
+
+
 def _regions(candidates: np.ndarray, scale: _Scale, drop_top: bool) -> list[np.ndarray]:
     """Connected regions of the cleaned candidate mask that are large enough (and, if asked, clear of row 0)."""
     cleaned = cv2.morphologyEx(candidates.astype(np.uint8), cv2.MORPH_OPEN, scale.kernel)
     cleaned = cv2.morphologyEx(cleaned, cv2.MORPH_CLOSE, scale.kernel)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(cleaned, connectivity=8)
-    return [
-        labels == index
-        for index in range(1, count)
-        if stats[index, cv2.CC_STAT_AREA] >= scale.min_area and not (drop_top and stats[index, cv2.CC_STAT_TOP] == 0)
-    ]
+    # Areas counted from the labels: OpenCV's per-component statistics cost ten times the labelling itself.
+    count, labels = cv2.connectedComponents(cleaned, connectivity=8)
+    if count < 2:
+        return []
+    areas = np.bincount(labels.ravel(), minlength=count)
+    topmost = set(np.unique(labels[0]).tolist()) if drop_top else set()
+    return [labels == index for index in range(1, count) if areas[index] >= scale.min_area and index not in topmost]
 
 
 def _contrast_strength(contrast: np.ndarray, region: np.ndarray) -> float:

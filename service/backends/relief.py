@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from service.backends.base import MetricDepth
-from service.core.masks import component_window
+from service.core.masks import component_window, frame_components
 
 
 @dataclass(frozen=True)
@@ -57,16 +57,15 @@ def find_depressions(depth: MetricDepth, params: ReliefParams = ReliefParams()) 
     geometry = depth.geometry
     if geometry is None:
         return []
-    depth_map, valid, plane = geometry.depth, geometry.valid, geometry.plane
-    dip = -geometry.height  # metres below the plane, > 0 under the road surface
+    # In numpy: a CPU runs torch's comparisons of a frame, and its bool ops, several times slower.
+    depth_map, valid, height = geometry.depth.numpy(), geometry.valid.numpy(), geometry.height.numpy()
     # Hysteresis: a region is seeded where it is clearly below the road and takes in the shallower pixels around
-    # it that belong to the same hole, out to near its rim.
-    seeds = (valid & (dip > params.min_dip_m)).numpy()
-    below = (valid & (dip > params.min_dip_m * params.rim_fraction)).numpy()
+    # it that belong to the same hole, out to near its rim (a dip of d below the plane is a height of -d).
+    seeds = valid & (height < -params.min_dip_m)
+    below = valid & (height < -params.min_dip_m * params.rim_fraction)
     k = depth.intrinsics
-    pixel_area = (depth_map**3 / (k.fx * k.fy * plane.offset)).numpy()
-    dip_np = dip.numpy()
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(below.view(np.uint8), connectivity=8)
+    area_scale = k.fx * k.fy * geometry.plane.offset
+    count, labels, stats = frame_components(below)
     found = []
     for index in range(1, count):
         if stats[index, cv2.CC_STAT_AREA] < params.min_pixels:
@@ -75,10 +74,12 @@ def find_depressions(depth: MetricDepth, params: ReliefParams = ReliefParams()) 
         inside = labels[window] == index
         if not seeds[window][inside].any():
             continue
-        area = float(pixel_area[window][inside].sum())
+        # The d³ / (fx·fy·h) m² of each pixel, computed over the region only.
+        region_depth = depth_map[window][inside]
+        area = float((region_depth * region_depth * region_depth / area_scale).sum())
         if area < params.min_area_m2:
             continue
-        deepest = float(np.quantile(dip_np[window][inside], 0.95))
+        deepest = float(np.quantile(-height[window][inside], 0.95))
         mask = np.zeros(labels.shape, dtype=bool)
         mask[window] = inside
         found.append(Depression(mask, deepest, area, min(deepest / params.full_dip_m, 1.0)))

@@ -213,12 +213,28 @@ def pixels_to_ground(
     return points, valid
 
 
+def pixel_rays(rows: torch.Tensor, cols: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(x/z, y/z)`` of the camera-frame rays through pixel columns ``cols`` and rows ``rows``: the point at
+    z-depth ``d`` on a pixel's ray is ``d·(x/z, y/z, 1)``. Each only depends on one of the two, so the rays of a
+    whole image are a row of ``x/z`` and a column of ``y/z``."""
+    return (cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1]
+
+
+def backproject_pixels(rows: torch.Tensor, cols: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points ``(..., 3)`` of the pixels at ``rows``, ``cols`` (float, broadcast to ``depth``'s
+    shape) with metric z-depth ``depth``."""
+    x_over_z, y_over_z = pixel_rays(rows, cols, K)
+    points = depth.new_empty((*depth.shape, 3))
+    # Written in place: on a CPU, stacking the three planes costs about three times as much.
+    points[..., 0] = x_over_z * depth
+    points[..., 1] = y_over_z * depth
+    points[..., 2] = depth
+    return points
+
+
 def backproject_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Camera-frame points ``(H, W, 3)`` of a metric z-depth image ``(H, W)`` (depth along the optical axis)."""
     height, width = depth.shape
     rows = torch.arange(height, device=depth.device, dtype=depth.dtype)
     cols = torch.arange(width, device=depth.device, dtype=depth.dtype)
-    v, u = torch.meshgrid(rows, cols, indexing="ij")
-    x = (u - K[0, 2]) / K[0, 0] * depth
-    y = (v - K[1, 2]) / K[1, 1] * depth
-    return torch.stack((x, y, depth), dim=-1)
+    return backproject_pixels(rows[:, None], cols, depth, K)

@@ -29,3 +29,21 @@ def component_window(stats: np.ndarray) -> Window:
         int(stats[key]) for key in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
     )
     return slice(top, top + height), slice(left, left + width)
+
+
+def frame_components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """``cv2.connectedComponentsWithStats(mask, connectivity=8)`` of an (H, W) bool mask: the same count, (H, W)
+    labels and stats of every component, but labelled on the window that holds the mask's pixels (the
+    background's row 0 of the stats covers that window only). OpenCV's stats cost as much for a background pixel
+    as for a component's: labelled whole, a sparse 640x360 mask costs about a millisecond."""
+    labels = np.zeros(mask.shape, dtype=np.int32)
+    window = bounding_window(mask)
+    if window is None:
+        return 1, labels, np.zeros((1, 5), dtype=np.int32)
+    # From an even row and column: OpenCV numbers components in the scan order of 2x2 blocks, so they keep theirs.
+    rows, cols = (slice(part.start & ~1, part.stop) for part in window)
+    count, window_labels, stats, _ = cv2.connectedComponentsWithStats(mask[rows, cols].view(np.uint8), connectivity=8)
+    labels[rows, cols] = window_labels
+    stats[:, cv2.CC_STAT_LEFT] += cols.start
+    stats[:, cv2.CC_STAT_TOP] += rows.start
+    return count, labels, stats

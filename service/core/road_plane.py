@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.core.camera import Intrinsics, backproject_depth
+from service.core.camera import Intrinsics, backproject_depth, backproject_pixels, pixel_rays
 from service.core.errors import InputError
 from service.core.masks import Window, bounding_window
 
@@ -79,9 +79,10 @@ def fit_plane_ransac(points: torch.Tensor, params: RoadPlaneParams, generator: t
         return None
     normals = normals[usable] / lengths[usable]
     offsets = -(normals * samples[usable, 0]).sum(dim=1)
-    distances = (points @ normals.T + offsets).abs()
-    best = int((distances < params.inlier_threshold_m).sum(dim=0).argmax())
-    inliers = points[distances[:, best] < params.inlier_threshold_m]
+    # In place and as 0/1 floats: a CPU makes and sums a bool matrix several times slower; the counts stay exact.
+    inside = (points @ normals.T).add_(offsets).abs_().lt_(params.inlier_threshold_m)
+    best = int(inside.sum(dim=0).argmax())
+    inliers = points[inside[:, best].bool()]
     if inliers.shape[0] < 3:
         return None
     centroid = inliers.mean(dim=0)
@@ -160,20 +161,34 @@ def _estimate_one(
 
 @dataclass(frozen=True)
 class RoadGeometry:
-    """A frame's points in the camera frame and the road plane fitted to them."""
+    """A frame's depth, the camera that took it and the road plane fitted to its points. The (H, W, 3) points are
+    never made for the whole frame: the height needs only each pixel's ray, and a use that needs points asks for
+    its window's."""
 
     depth: torch.Tensor
     """(H, W) metric z-depth."""
-    points: torch.Tensor
-    """(H, W, 3) camera-frame points."""
     valid: torch.Tensor
     """(H, W) bool: depth present and within range."""
     plane: Plane
+    intrinsics: Intrinsics
+
+    def points(self, window: Window) -> torch.Tensor:
+        """(h, w, 3) camera-frame points of a window of the frame (0 where it has no depth)."""
+        rows, cols = (torch.arange(size, dtype=torch.float32)[part] for size, part in zip(self.depth.shape, window))
+        depth = torch.where(self.valid[window], self.depth[window], 0.0)
+        return backproject_pixels(rows[:, None], cols, depth, self.intrinsics.tensor())
 
     @cached_property
     def height(self) -> torch.Tensor:
         """(H, W) metres above the road plane (< 0 below it); computed once, read by every use of the frame."""
-        return self.points @ self.plane.normal + self.plane.offset
+        # A point is its depth times its pixel's ray, so its height is depth·(normal·ray) + offset, and normal·ray
+        # is a row of column terms plus a column of row terms.
+        rows, cols = (torch.arange(size, dtype=torch.float32) for size in self.depth.shape)
+        x_over_z, y_over_z = pixel_rays(rows, cols, self.intrinsics.tensor())
+        normal, offset = self.plane.normal, self.plane.offset
+        along_ray = normal[0] * x_over_z + (normal[1] * y_over_z + normal[2])[:, None]
+        # In place; a pixel without depth gets the height of depth 0, the camera's.
+        return along_ray.mul_(self.depth).add_(offset).masked_fill_(~self.valid, offset)
 
     def with_depth(self, mask: torch.Tensor | np.ndarray) -> tuple[Window, torch.Tensor] | None:
         """The window holding a region's (H, W) ``mask`` and, within it, the region's pixels that have depth; None
@@ -213,19 +228,27 @@ def road_geometry(
     """The road plane of a whole (H, W) metric z-depth image (0, negative or non-finite = missing), by RANSAC
     over every point within ``max_range_m``; None when too few points, or too few agreeing ones (under
     ``min_inlier_ratio``), leave no trustworthy road."""
-    depth_map = torch.as_tensor(np.asarray(depth, dtype=np.float32))
-    valid = torch.isfinite(depth_map) & (depth_map > 0) & (depth_map <= max_range_m)
-    if int(valid.sum()) < fit.min_ring_points:
+    depth_map = np.asarray(depth, dtype=np.float32)
+    # In numpy: a CPU runs torch's comparisons of a frame, and its bool ops, several times slower.
+    valid = np.isfinite(depth_map) & (depth_map > 0) & (depth_map <= max_range_m)
+    candidates = np.flatnonzero(valid)
+    if candidates.size < fit.min_ring_points:
         return None
-    points = backproject_depth(torch.where(valid, depth_map, torch.zeros_like(depth_map)), intrinsics.tensor())
     generator = torch.Generator().manual_seed(fit.seed)
-    # Only the pixels the fit draws are gathered (the same draw as from all valid points, without copying them).
-    candidates = valid.flatten().nonzero().squeeze(1)
-    pick = _fit_sample(candidates.numel(), fit, generator)
-    plane = fit_plane_ransac(points.view(-1, 3)[candidates if pick is None else candidates[pick]], fit, generator)
+    # Only the pixels the fit draws are back-projected (the same draw as from all valid points, without making them).
+    pick = _fit_sample(candidates.size, fit, generator)
+    drawn = candidates if pick is None else candidates[pick.numpy()]
+    plane = fit_plane_ransac(_points_at(depth_map, drawn, intrinsics), fit, generator)
     if plane is None or plane.inlier_ratio < min_inlier_ratio:
         return None
-    return RoadGeometry(depth_map, points, valid, plane)
+    return RoadGeometry(torch.as_tensor(depth_map), torch.from_numpy(valid), plane, intrinsics)
+
+
+def _points_at(depth: np.ndarray, pixels: np.ndarray, intrinsics: Intrinsics) -> torch.Tensor:
+    """Camera-frame points (N, 3) of the pixels at flat indices ``pixels`` of an (H, W) z-depth image."""
+    rows, cols = np.divmod(pixels, depth.shape[1])
+    coords = (torch.from_numpy(index.astype(np.float32)) for index in (rows, cols))
+    return backproject_pixels(*coords, torch.from_numpy(depth[rows, cols]), intrinsics.tensor())
 
 
 def depths_below_frame_plane(

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from service.core.camera import Extrinsics
-from service.core.masks import Window, component_window
+from service.core.masks import Window, component_window, frame_components
 from service.core.road_plane import RoadGeometry
 
 STANDING_HEIGHT_M = 0.15
@@ -58,8 +58,7 @@ def standing_obstacles(geometry: RoadGeometry, segments: Sequence[tuple[str, np.
     """The footprint of every ``(label, mask)`` segment that stands above the road plane, then of every other
     compact group of points that does (labelled ``obstacle``): depth finds a cone whatever its colour, from
     further off than its colour can (JPEG washes a small cone's orange out)."""
-    height, valid = geometry.height, geometry.valid
-    found, claimed = [], torch.zeros_like(valid)
+    found, claimed = [], torch.zeros_like(geometry.valid)
     for label, mask in segments:
         region = geometry.with_depth(mask)
         footprint = None if region is None else _footprint(geometry, label, *region)
@@ -67,8 +66,9 @@ def standing_obstacles(geometry: RoadGeometry, segments: Sequence[tuple[str, np.
             found.append(footprint)
             window, inside = region
             claimed[window] |= inside
-    raised = ((height > _ABOVE_ROAD_M) & valid).numpy().astype(np.uint8)
-    _, components, stats, _ = cv2.connectedComponentsWithStats(raised, connectivity=8)
+    # In numpy: a CPU runs torch's comparisons of a frame, and its bool ops, several times slower.
+    raised = (geometry.height.numpy() > _ABOVE_ROAD_M) & geometry.valid.numpy()
+    _, components, stats = frame_components(raised)
     areas = stats[1:, cv2.CC_STAT_AREA]
     largest = [int(i) + 1 for i in np.argsort(-areas)[:MAX_UNLABELLED_GROUPS] if areas[i] >= MIN_UNLABELLED_PIXELS]
     for index in largest:
@@ -89,7 +89,7 @@ def _footprint(geometry: RoadGeometry, label: str, window: Window, inside: torch
     if float(torch.quantile(heights, 0.9)) < STANDING_HEIGHT_M:
         return None
     above = heights > _ABOVE_ROAD_M
-    base = geometry.points[window][inside][above] - heights[above, None] * geometry.plane.normal  # onto the plane
+    base = geometry.points(window)[inside][above] - heights[above, None] * geometry.plane.normal  # onto the plane
     centre = base.mean(dim=0)
     radius = max(float((base - centre).norm(dim=1).max()), MIN_RADIUS_M)
     return StandingObstacle(label, *(float(value) for value in centre), radius=radius)

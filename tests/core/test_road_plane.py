@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.core.camera import project_points
+from service.core.camera import backproject_depth, project_points
 from service.core.errors import InputError
 from service.core.road_plane import RoadPlaneParams, depths_below_frame_plane, estimate_hazard_depths, road_geometry
 from service.synthetic import Pothole, road_scene
@@ -93,3 +93,15 @@ def test_ground_scale_is_the_pixels_a_metre_of_road_spans_at_the_hazard():
     assert across == pytest.approx(float(abs(uv[0, 0] - uv[1, 0])), rel=0.05)
     assert along == pytest.approx(float(abs(uv[2, 1] - uv[3, 1])), rel=0.15)
     assert geometry.ground_scale(np.zeros_like(scene.masks[0]), scene.intrinsics) is None
+
+
+def test_the_height_and_window_points_are_those_of_the_back_projected_frame():
+    scene = road_scene([Pothole(x=10.0, y=0.5, semi_x=0.7, semi_y=0.5, depth=0.06)], noise_m=0.002, seed=4)
+    geometry = road_geometry(scene.depth, scene.intrinsics)
+    assert geometry is not None
+    depth = torch.where(geometry.valid, geometry.depth, 0.0).double()
+    points = backproject_depth(depth, scene.intrinsics.tensor(dtype=torch.float64))
+    height = points @ geometry.plane.normal.double() + geometry.plane.offset
+    torch.testing.assert_close(geometry.height.double(), height, atol=1e-6, rtol=0)
+    window = (slice(200, 260), slice(300, 380))
+    torch.testing.assert_close(geometry.points(window).double(), points[window], atol=1e-5, rtol=0)

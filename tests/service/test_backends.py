@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from service.backends.base import Reasoner, Segmenter
 from service.backends.classical import ClassicalSegmenter, cue_kinds
-from service.backends.cues import ROAD_TOP, find_cues
+from service.backends.cues import ROAD_TOP, _median_count, _road_level, find_cues
 from service.backends.heuristic import HeuristicReasoner
 from service.core.errors import InputError
 
@@ -268,3 +268,12 @@ def test_a_puddle_apart_from_a_pothole_is_not_water_filled():
     hazards = HeuristicReasoner().reason(_with_puddle(_with_pothole(_road())), 10.0, 0.0).hazards
     labels = {h.label for h in hazards}
     assert {"pothole", "puddle"} <= labels and "water-filled pothole" not in labels
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_cues_medians_are_numpys(seed):
+    rng = np.random.default_rng(seed)
+    values = rng.integers(0, 1021, size=(1 + seed, 2 * seed + 3)).astype(np.int16)  # odd and even counts
+    assert _median_count(values) == float(np.median(values))
+    levels = rng.integers(0, 256, size=(5, 6 + seed), dtype=np.uint8)
+    np.testing.assert_array_equal(_road_level(levels), np.median(levels, axis=1, keepdims=True).astype(np.float32))
