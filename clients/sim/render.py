@@ -32,9 +32,12 @@ _GRAVEL_SCALE = 1.7
 """Gravel speckle is finer than the asphalt grain by this factor."""
 _SKY_HORIZON = np.array([228.0, 214.0, 200.0], dtype=np.float32)
 _SKY_ZENITH = np.array([205.0, 150.0, 95.0], dtype=np.float32)
+_SKY_RISE = _SKY_ZENITH - _SKY_HORIZON
 _PAINT = np.array([225.0, 228.0, 230.0], dtype=np.float32)
 _SHOULDER = np.array([112.0, 128.0, 140.0], dtype=np.float32)
 _GRASS = np.array([55.0, 112.0, 66.0], dtype=np.float32)
+_VERGE = _SHOULDER + (_GRASS - _SHOULDER)
+"""The grass colour as the shoulder-to-grass blend reaches it (float32 rounding included)."""
 _CONE = np.array([30.0, 115.0, 250.0], dtype=np.float32)
 _WHITE = np.array([235.0, 235.0, 235.0], dtype=np.float32)
 _SIGN_PANEL = np.array([170.0, 85.0, 25.0], dtype=np.float32)
@@ -120,9 +123,10 @@ class Appearance:
 
 
 @functools.cache
-def _texture_tile() -> np.ndarray:
-    """A periodic (TILE, TILE, 3) float32 texture: fine grain, wear patches, shadow field (the last two ranked to
-    be uniform on [0, 1], so a threshold on them covers a known fraction of the ground)."""
+def _texture_tile() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Periodic (TILE, TILE) float32 texture layers: fine grain, wear patches, shadow field (the last two ranked to
+    be uniform on [0, 1], so a threshold on them covers a known fraction of the ground). Separate planes, because
+    three one-channel remaps beat one three-channel remap and its split."""
     rng = np.random.default_rng(20240611)
     grain = rng.random((_TILE, _TILE), dtype=np.float32)
     layers = [grain]
@@ -131,7 +135,7 @@ def _texture_tile() -> np.ndarray:
         ranks = np.empty(blurred.size, dtype=np.float32)
         ranks[np.argsort(blurred, axis=None)] = np.linspace(0.0, 1.0, blurred.size, dtype=np.float32)
         layers.append(ranks.reshape(blurred.shape))
-    return np.ascontiguousarray(np.stack(layers, axis=-1))
+    return layers[0], layers[1], layers[2]
 
 
 def _periodic_blur(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -144,27 +148,37 @@ def _nearest_grain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The texture tile's grain at world points, unfiltered: the hard-edged speckle of loose stones."""
     rows = np.floor(y / TEXTURE_CELL_M).astype(np.int64) % _TILE
     cols = np.floor(x / TEXTURE_CELL_M).astype(np.int64) % _TILE
-    return _texture_tile()[rows, cols, 0]
+    return _texture_tile()[0][rows, cols]
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
+    """Smoothstep of ``x``, computed in place."""
+    np.clip(x, 0.0, 1.0, out=x)
+    rise = np.multiply(x, 2.0)
+    np.subtract(3.0, rise, out=rise)
+    x *= x
+    x *= rise
+    return x
 
 
 class Renderer:
-    """Renders one camera. Per-pixel rays are computed once here, each frame only rotates them; images are built
-    as planar (3, H, W) float32 channels, which numpy processes several times faster than interleaved pixels."""
+    """Renders one camera. Camera rays are computed once here, each frame only rotates them; images are built
+    as planar (3, H, W) float32 channels, which numpy processes several times faster than interleaved pixels.
+    A frame is built in place where it can, and the ground only in the band of rows that sees it."""
 
     def __init__(self, intrinsics: Intrinsics, mount: CameraMount, size: tuple[int, int] | None = None) -> None:
         """``size`` is (width, height); by default the one whose centre is the principal point."""
         width, height = size or (round(2 * intrinsics.cx + 1), round(2 * intrinsics.cy + 1))
         self.intrinsics, self.mount, self.width, self.height = intrinsics, mount, width, height
-        v, u = np.mgrid[0:height, 0:width].astype(np.float32)
-        self._rays = np.stack(((u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy))
-        self._ray_norm = np.sqrt(1.0 + self._rays[0] ** 2 + self._rays[1] ** 2)
+        # A camera ray (x, y, 1) takes its x from the pixel's column and its y from its row.
+        self._ray_x = (np.arange(width, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
+        self._ray_y = (np.arange(height, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
+        self._ray_norm = np.sqrt(1.0 + self._ray_x**2 + self._ray_y[:, None] ** 2)
+        self._detail_scale = TEXTURE_CELL_M * intrinsics.fy * mount.height
+        self._k = intrinsics.tensor(dtype=torch.float64)
         self._tile = _texture_tile()
         self._noise = np.random.default_rng(7).standard_normal((3, height + _NOISE_PAD, width + _NOISE_PAD), np.float32)
+        self._scaled_noise = (1.0, self._noise)  # (sigma, the noise field times it): a trial keeps its sigma
 
     def render(
         self,
@@ -181,46 +195,70 @@ class Renderer:
         without one), and ``jpeg`` round-trips the image through the appearance's JPEG quality."""
         extrinsics = extrinsics_from_mount(self.mount, x, y, yaw, lean)
         center = extrinsics.camera_center.astype(np.float32)
-        rotation = extrinsics.rotation.astype(np.float32)
-        # World directions of the camera rays (x, y, 1): R^T applied to each.
-        rays = np.stack(
-            [self._rays[0] * rotation[0, j] + self._rays[1] * rotation[1, j] + rotation[2, j] for j in range(3)]
-        )
-        with np.errstate(divide="ignore"):
-            depth = -center[2] / np.minimum(rays[2], -1e-6)
-        depth *= (rays[2] < -1e-6) & (depth <= FAR_M)  # 0 where the ray sees no ground
-        gx, gy = center[0] + depth * rays[0], center[1] + depth * rays[1]
+        rays = self._world_rays(extrinsics.rotation.astype(np.float32))
+        depth = _ground_depth(center, rays[2])
         # The ground is textured only from the first row that sees it: the rows above are all sky.
         seen = np.flatnonzero((depth > 0).any(axis=1))
-        band = slice(int(seen[0]) if seen.size else self.height, None)
-        grain, wear, shadow = self._texture(appearance, gx[band], gy[band])
-        colour = np.zeros((3, self.height, self.width), dtype=np.float32)
-        off_road = np.zeros(depth.shape, dtype=bool)
-        colour[:, band], off_road[band] = self._ground_colour(
-            world.road, appearance, gx[band], gy[band], depth[band], grain, wear
-        )
+        top = int(seen[0]) if seen.size else self.height
+        band_rays, band_depth = rays[:, top:], depth[top:]
+        colour = np.empty((3, self.height, self.width), dtype=np.float32)
+        band_colour = colour[:, top:]
+        gx, gy, band_off_road, light = self._ground(world.road, appearance, center, band_rays, band_depth, band_colour)
         instances = np.zeros(depth.shape, dtype=np.int16)
         windows = self._windows(world.hazards, extrinsics) if world.hazards else []
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
             if window is not None and hazard.kind not in VERTICAL_KINDS:
-                _SurfaceWindow(hazard, appearance, center, rays, gx, gy, depth, window).paint(
-                    colour, instances, index + 1
+                band_window = self._band_window(window, top)
+                _SurfaceWindow(hazard, appearance, center, band_rays, gx, gy, band_depth, band_window).paint(
+                    band_colour, instances[top:], index + 1
                 )
-        colour[:, band] *= _light(appearance, shadow)
-        elevation = np.sqrt(np.clip(rays[2] / self._ray_norm, 0.0, 1.0))
-        sky = _SKY_HORIZON[:, None, None] + (_SKY_ZENITH - _SKY_HORIZON)[:, None, None] * elevation
-        colour = sky + (colour - sky) * (depth > 0)
+        band_colour *= light
+        self._paint_sky(colour, rays[2], depth, top)
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
             if window is not None and hazard.kind in VERTICAL_KINDS:
                 _paint_vertical(hazard, appearance, center, rays, depth, window, colour, instances, index + 1)
         if rng is not None and appearance.noise_sigma > 0:
             row, col = rng.integers(0, _NOISE_PAD, 2)
-            colour += appearance.noise_sigma * self._noise[:, row : row + self.height, col : col + self.width]
-        image = np.stack(np.clip(colour, 0.0, 255.0).astype(np.uint8), axis=-1)
+            colour += self._noise_field(appearance.noise_sigma)[:, row : row + self.height, col : col + self.width]
+        image = _to_image(colour)
         if jpeg:
             _, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, appearance.jpeg_quality])
             image = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
-        return Frame(image, depth, instances, extrinsics, self.intrinsics, off_road & (depth > 0))
+        off_road = np.zeros(depth.shape, dtype=bool)
+        off_road[top:] = band_off_road & (band_depth > 0)  # with the depth cones and signs have set
+        return Frame(image, depth, instances, extrinsics, self.intrinsics, off_road)
+
+    def _world_rays(self, rotation: np.ndarray) -> np.ndarray:
+        """(3, H, W) world directions of the camera rays (x, y, 1): R^T applied to each. Their x and y terms vary
+        along one image axis only, so they are multiplied per column and per row before broadcasting."""
+        rays = np.empty((3, self.height, self.width), dtype=np.float32)
+        for j, ray in enumerate(rays):
+            np.add(self._ray_x * rotation[0, j], (self._ray_y * rotation[1, j])[:, None], out=ray)
+            ray += rotation[2, j]
+        return rays
+
+    def _ground(
+        self,
+        road: Road,
+        appearance: Appearance,
+        center: np.ndarray,
+        rays: np.ndarray,
+        depth: np.ndarray,
+        out: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Write the unlit colour of the ground that ``rays`` from ``center`` meet at ``depth`` into ``out``;
+        return the world points (x, y), where they lie off the road, and the light on them."""
+        gx, gy = (np.multiply(depth, rays[axis]) for axis in range(2))
+        gx += center[0]
+        gy += center[1]
+        grain, wear, shadow = self._texture(appearance, gx, gy)
+        off_road = self._ground_colour(road, appearance, gx, gy, depth, grain, wear, out)
+        return gx, gy, off_road, _light(appearance, shadow)
+
+    def _band_window(self, window: tuple[slice, slice], top: int) -> tuple[slice, slice]:
+        """``window`` in the rows from ``top`` down: a surface hazard is not seen above them, where all is sky."""
+        rows = range(self.height)[window[0]]
+        return slice(max(rows.start - top, 0), max(rows.stop - top, 0)), window[1]
 
     def _ground_colour(
         self,
@@ -231,35 +269,79 @@ class Renderer:
         depth: np.ndarray,
         grain: np.ndarray,
         wear: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Unlit (3, H, W) colour of the flat ground (textured asphalt, lane paint, shoulders and grass), and
-        where it lies beyond the asphalt's edges."""
-        # Fade the fine grain once a pixel covers more than a texture cell, so distant asphalt does not sparkle.
-        detail = np.minimum(TEXTURE_CELL_M * self.intrinsics.fy * self.mount.height / (depth * depth + 1e-6), 1.0)
-        grey = appearance.asphalt_tone * (
-            1.0 + 0.12 * appearance.asphalt_wear * (2.0 * wear - 1.0) + 0.14 * detail * (grain - 0.5)
-        )
-        s, offset = road.to_road(gx, gy)
-        from_right = offset - road.right_edge_m
+        out: np.ndarray,
+    ) -> np.ndarray:
+        """Write the unlit (3, H, W) colour of the flat ground (textured asphalt, lane paint, shoulders and grass)
+        into ``out``; return where it lies beyond the asphalt's edges."""
+        grey = self._asphalt_grey(appearance, depth, grain, wear)
+        offset = road.offset(gx, gy)
         beyond = road.past_edge_m(offset)
-        on_verge = beyond >= road.shoulder_m
-        off_road = beyond > 0
-        roughness = 0.85 + 0.3 * grain
-        paint = _paint_cover(road, s, from_right, depth / self.intrinsics.fx)
-        channels = []
-        for channel in range(3):
-            verge = _SHOULDER[channel] + (_GRASS[channel] - _SHOULDER[channel]) * on_verge
-            ground = grey * _ASPHALT_TINT[channel]
-            ground += (verge * roughness - ground) * off_road
-            channels.append(ground + (_PAINT[channel] - ground) * paint)
-        return np.stack(channels), off_road
+        on_verge, off_road = beyond >= road.shoulder_m, beyond > 0
+        roughness = np.multiply(grain, 0.3)
+        roughness += 0.85
+        painted, paint = _paint_cover(road, gx, gy, offset - road.right_edge_m, depth, self.intrinsics.fx)
+        for ground, tint, shoulder, verge, paint_colour in zip(out, _ASPHALT_TINT, _SHOULDER, _VERGE, _PAINT):
+            np.multiply(grey, tint, out=ground)
+            edge = np.multiply(roughness, shoulder)
+            np.multiply(roughness, verge, out=edge, where=on_verge)
+            edge -= ground
+            edge *= off_road
+            ground += edge
+            pixels = ground.reshape(-1)
+            under = pixels[painted]
+            pixels[painted] = under + (paint_colour - under) * paint
+        return off_road
+
+    def _asphalt_grey(
+        self, appearance: Appearance, depth: np.ndarray, grain: np.ndarray, wear: np.ndarray
+    ) -> np.ndarray:
+        """The asphalt's grey level: its tone, worn patches and grain. The grain fades once a pixel covers more
+        than a texture cell, so distant asphalt does not sparkle."""
+        detail = np.multiply(depth, depth)
+        detail += 1e-6
+        np.divide(self._detail_scale, detail, out=detail)
+        np.minimum(detail, 1.0, out=detail)
+        detail *= 0.14
+        detail *= grain - 0.5
+        grey = np.multiply(wear, 2.0)
+        grey -= 1.0
+        grey *= 0.12 * appearance.asphalt_wear
+        grey += 1.0
+        grey += detail
+        grey *= appearance.asphalt_tone
+        return grey
 
     def _texture(self, appearance: Appearance, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, ...]:
         """Grain, wear and shadow fields sampled (bilinear, wrapping) at world points."""
-        shift_x, shift_y = appearance.texture_shift_m
-        map_x = _wrap((gx + shift_x) / TEXTURE_CELL_M, _TILE)
-        map_y = _wrap((gy + shift_y) / TEXTURE_CELL_M, _TILE)
-        return tuple(cv2.split(cv2.remap(self._tile, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)))
+        maps = []
+        for coordinate, shift in zip((gx, gy), appearance.texture_shift_m):
+            cells = np.add(coordinate, shift)
+            cells /= TEXTURE_CELL_M
+            maps.append(_wrap(cells, _TILE))
+        return tuple(cv2.remap(layer, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP) for layer in self._tile)
+
+    def _paint_sky(self, colour: np.ndarray, up: np.ndarray, depth: np.ndarray, top: int) -> None:
+        """Put sky, brightening from the horizon up, where rays see no ground: in all rows above ``top`` (which
+        ``colour`` holds nothing for) and where ``depth`` is 0 below it. ``up``: the rays' world z components."""
+        # From row `level` on, every ray points below the horizon, where the sky is the horizon's colour.
+        rising = np.flatnonzero((up > 0).any(axis=1))
+        level = max(int(rising[-1]) + 1 if rising.size else 0, top)
+        elevation = np.divide(up[:level], self._ray_norm[:level])
+        np.clip(elevation, 0.0, 1.0, out=elevation)
+        np.sqrt(elevation, out=elevation)
+        ground = depth[top:] > 0
+        for plane, horizon, rise in zip(colour, _SKY_HORIZON, _SKY_RISE):
+            sky = np.multiply(elevation, rise)
+            sky += horizon
+            plane[:top] = sky[:top]
+            _blend_sky(plane[top:level], sky[top:], ground[: level - top])
+            _blend_sky(plane[level:], horizon, ground[level - top :])
+
+    def _noise_field(self, sigma: float) -> np.ndarray:
+        """The noise field scaled to ``sigma``, kept between frames."""
+        if self._scaled_noise[0] != sigma:
+            self._scaled_noise = (sigma, sigma * self._noise)
+        return self._scaled_noise[1]
 
     def _windows(self, hazards: tuple[Hazard, ...], extrinsics: Extrinsics) -> list[tuple[slice, slice] | None]:
         """Per hazard, the pixel rectangle that can see it: its bounding box projected, the whole frame when
@@ -272,8 +354,8 @@ class Renderer:
             for dy in (-reach, reach)
             for z in (-hazard.depth_m, hazard.height_m)
         ]
-        k, t_cw = self.intrinsics.tensor(dtype=torch.float64), extrinsics.tensor(dtype=torch.float64)
-        projection = project_points(torch.tensor(corners, dtype=torch.float64).reshape(-1, 8, 3), k, t_cw)
+        t_cw = extrinsics.tensor(dtype=torch.float64)
+        projection = project_points(torch.tensor(corners, dtype=torch.float64).reshape(-1, 8, 3), self._k, t_cw)
         windows: list[tuple[slice, slice] | None] = []
         for uv, valid in zip(projection.uv.numpy(), projection.valid.numpy()):
             if not valid.any():
@@ -289,28 +371,73 @@ class Renderer:
 
 
 def _wrap(values: np.ndarray, period: float) -> np.ndarray:
-    """``values`` modulo ``period`` (np.mod is several times slower on float32 frames)."""
-    return (values - np.floor(values / period) * period).astype(np.float32)
+    """``values`` modulo ``period``, as float32 (np.mod is several times slower on float32 frames)."""
+    turns = values / period
+    np.floor(turns, out=turns)
+    turns *= period
+    np.subtract(values, turns, out=turns)
+    return turns.astype(np.float32, copy=False)
+
+
+def _ground_depth(center: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Ray parameters where rays from ``center`` with world z components ``up`` meet the ground z = 0, which are
+    their z-depths; 0 where a ray sees no ground (at or above the horizon, or beyond FAR_M)."""
+    depth = np.minimum(up, -1e-6)
+    np.divide(-center[2], depth, out=depth)
+    depth *= (up < -1e-6) & (depth <= FAR_M)
+    return depth
 
 
 def _light(appearance: Appearance, shadow: np.ndarray) -> np.ndarray:
     """Brightness of the ground: the sun's light, dimmed with soft edges where the world-fixed ``shadow`` field
     falls below the appearance's shadow cover."""
-    inside = _smoothstep((appearance.shadow_cover - shadow) / 0.03 + 0.5)
-    return appearance.light * (1.0 - appearance.shadow_strength * inside)
+    inside = np.subtract(appearance.shadow_cover, shadow)
+    inside /= 0.03
+    inside += 0.5
+    light = _smoothstep(inside)  # in place: ``inside`` becomes the light
+    light *= appearance.shadow_strength
+    np.subtract(1.0, light, out=light)
+    light *= appearance.light
+    return light
 
 
-def _paint_cover(road: Road, s: np.ndarray, from_right: np.ndarray, pixel_m: np.ndarray) -> np.ndarray:
-    """How much of each pixel is lane paint: solid edge lines just inside the road's edges and dashed lines
-    between lanes, antialiased by the pixel's lateral footprint ``pixel_m``."""
+def _paint_cover(
+    road: Road, x: np.ndarray, y: np.ndarray, from_right: np.ndarray, depth: np.ndarray, fx: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """How much of the pixels seeing world points (x, y) is lane paint: solid edge lines just inside the road's
+    edges and dashed lines between lanes, antialiased by the pixel's lateral footprint depth / fx. Paint covers
+    few pixels, so this is the flat indices of those it can reach and its (float64) cover of them."""
     width, lane = road.width_m, road.lane_width_m
     edge_inset = 0.1 + PAINT_HALF_WIDTH_M
-    to_edge = np.minimum(np.abs(from_right - edge_inset), np.abs(from_right - (width - edge_inset)))
+    to_edge = np.abs(from_right - edge_inset)
+    np.minimum(to_edge, np.abs(from_right - (width - edge_inset)), out=to_edge)
     lane_phase = _wrap(from_right, lane)
-    to_divider = np.minimum(lane_phase, lane - lane_phase)
+    to_divider = np.minimum(lane_phase, lane - lane_phase, out=lane_phase)
+    reach = np.divide(depth, fx)
+    reach += PAINT_HALF_WIDTH_M + 1e-4  # beyond this the cover is 0, with a margin for rounding
+    near = np.flatnonzero(np.minimum(to_edge, to_divider) < reach)
+    # Only the pixels near a line need to know whether a divider's dash is there, from their arc length.
+    to_edge, to_divider, from_right, x, y, depth = (
+        values.reshape(-1)[near] for values in (to_edge, to_divider, from_right, x, y, depth)
+    )
+    s = road.arc_length(x, y)
     dashed = (from_right > lane / 2) & (from_right < width - lane / 2) & (_wrap(s, _DASH_M + _GAP_M) < _DASH_M)
-    distance = np.minimum(to_edge, to_divider + 1e3 * ~dashed)
-    return np.clip((PAINT_HALF_WIDTH_M - distance) / (pixel_m + 1e-4) + 0.5, 0.0, 1.0)
+    distance = np.where(dashed, np.minimum(to_edge, to_divider), to_edge)
+    cover = (PAINT_HALF_WIDTH_M - distance.astype(np.float64)) / (depth / fx + 1e-4) + 0.5
+    return near, np.clip(cover, 0.0, 1.0, out=cover)
+
+
+def _blend_sky(colour: np.ndarray, sky: np.ndarray | np.float32, ground: np.ndarray) -> None:
+    """``colour`` where ``ground``, else ``sky``: computed as sky + (colour - sky) · ground, as it always was."""
+    colour -= sky
+    colour *= ground
+    colour += sky
+
+
+def _to_image(colour: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 of planar float colour, clipped and truncated like ``astype`` (cv2's conversions round)."""
+    np.clip(colour, 0.0, 255.0, out=colour)
+    return cv2.merge(list(colour.astype(np.uint8)))
 
 
 @dataclass

@@ -71,15 +71,26 @@ class Road:
 
     def to_road(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Road ``(s, offset)`` of world points; exact, for points on the near side of an arc's centre."""
+        return self.arc_length(x, y), self.offset(x, y)
+
+    def arc_length(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Road ``s`` of world points, as ``to_road`` gives it."""
         x, y = np.asarray(x), np.asarray(y)
         if self.radius_m is None:
-            return x, y
+            return x
         radius = self.radius_m
         sign = np.sign(radius)
         # Seen from the centre of curvature (0, R), the point lies at (R - offset)·(sin h, -cos h).
-        dx, dy = x, y - radius
-        heading = np.arctan2(sign * dx, -sign * dy)
-        return heading * radius, radius - sign * np.sqrt(dx * dx + dy * dy)
+        return np.arctan2(sign * x, -sign * (y - radius)) * radius
+
+    def offset(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Road ``offset`` of world points, as ``to_road`` gives it; on an arc, far cheaper than the arc length."""
+        x, y = np.asarray(x), np.asarray(y)
+        if self.radius_m is None:
+            return y
+        radius = self.radius_m
+        dy = y - radius
+        return radius - np.sign(radius) * np.sqrt(x * x + dy * dy)
 
 
 @dataclass(frozen=True)
