@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 
@@ -126,9 +127,12 @@ class DeviceEngine:
         torch.empty(1, device=device)  # a device that is not there fails the worker's load here, saying why
         if torch.device(device).type == "cpu":
             # Measured here: from a thread other than the main one, torch's intra-op threads add overhead and no
-            # speed (a 441-rollout plan 3.4 ms with two, 2.0 ms with one; 10,000 rollouts 15 ms either way). A CPU
-            # worker therefore computes on one thread, and the CPU gets one worker per core (ARAS_DEVICES).
+            # speed (a 441-rollout plan 3.4 ms with two, 2.0 ms with one; 10,000 rollouts 15 ms either way), and
+            # OpenCV's cost CPU for little speed (a simulator risk map 20.1 ms of CPU in 16.3 ms with two, 16.5 ms
+            # in 16.5 ms with one). A CPU worker therefore computes on one thread, and the CPU gets one worker per
+            # core (ARAS_DEVICES).
             torch.set_num_threads(1)
+            cv2.setNumThreads(1)
         self.device = device
         self.planner = Planner(device=device)
         self.reasoner = build_local_reasoner(settings)

@@ -35,7 +35,7 @@ from clients.carla_bridge.frames import (
 from clients.carla_bridge.props import PropChoice
 from clients.carla_bridge.world import Shot
 from clients.sim.bike import BikeState, TruthBike
-from clients.sim.render import Frame
+from clients.sim.render import CameraPose, Frame
 from clients.sim.scenario import CameraSpec, Trial
 from service.core.dynamics import BikeParams
 
@@ -124,6 +124,9 @@ class CarlaEnvironment:
 
     def observe(self) -> Frame:
         return self._frame
+
+    def camera(self) -> CameraPose:
+        return self._frame.camera
 
     def step(self, accel: float, steer_rate: float, dt: float) -> BikeState:
         """The truth bike under the rider's applied commands, then CARLA's frame from the new pose (CARLA's clock

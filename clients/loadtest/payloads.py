@@ -69,7 +69,7 @@ def render_shots(count: int = 16, scenario_path: str | Path = DEFAULT_SCENARIO, 
             Shot(
                 files=riskmap_files(frame, trial.appearance.jpeg_quality),
                 fields=riskmap_fields(frame, state, "full", ""),
-                plan=plan_body(state, trial.goal, frame, None, max(speed, 1.0)),
+                plan=plan_body(state, trial.goal, frame.camera, None, max(speed, 1.0)),
             )
         )
     return shots

@@ -20,7 +20,7 @@ import numpy as np
 
 from clients.sim.bike import BikeState, TruthBike
 from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
-from clients.sim.render import Frame, Renderer
+from clients.sim.render import CameraPose, Frame, Renderer
 from clients.sim.rider import Rider
 from clients.sim.scenario import Scenario, Trial
 from clients.sim.world import Hazard, Road
@@ -71,6 +71,10 @@ class Environment(Protocol):
         """The camera frame at the current state."""
         ...
 
+    def camera(self) -> CameraPose:
+        """The camera at the current state, without its frame (for a method that uses no image)."""
+        ...
+
     def step(self, accel: float, steer_rate: float, dt: float) -> BikeState:
         """Apply the rider's commands for ``dt`` seconds; the new state."""
         ...
@@ -80,7 +84,10 @@ class SimEnvironment:
     """The simulator's world: one trial of a scenario, its ray-cast camera and its truth bike."""
 
     def __init__(self, trial: Trial, rng: np.random.Generator) -> None:
-        self.trial, self.rng = trial, rng
+        """``rng`` drives the truth bike; the camera's sensor noise has a stream of its own spawned from it, so a
+        trial rides the same whether its frames are drawn or not."""
+        self.trial = trial
+        self._sensor_rng = rng.spawn(1)[0]
         self.goal = trial.goal
         self.hazards = trial.world.hazards
         self.road = trial.world.road
@@ -96,7 +103,11 @@ class SimEnvironment:
 
     def observe(self) -> Frame:
         s = self._state
-        return self._renderer.render(self.trial.world, self.trial.appearance, s.x, s.y, s.yaw, s.lean, self.rng)
+        return self._renderer.render(self.trial.world, self.trial.appearance, s.x, s.y, s.yaw, s.lean, self._sensor_rng)
+
+    def camera(self) -> CameraPose:
+        s = self._state
+        return self._renderer.camera(s.x, s.y, s.yaw, s.lean)
 
     def step(self, accel: float, steer_rate: float, dt: float) -> BikeState:
         self._state = self._bike.step(self._state, accel, steer_rate, dt)
@@ -112,7 +123,8 @@ class StepView:
     """The trial's scene prefix."""
     step: int
     frame: Frame
-    """The frame whose camera /plan was given: the one the risk map was made from."""
+    """The frame whose camera /plan was given: the one the risk map was made from (frames are drawn for an
+    observer even when the method uses none)."""
     plan_request: dict[str, object]
     riskmap: dict[str, Any] | None
     """The /riskmap answer the plan used; None for plain DWA."""
@@ -147,6 +159,9 @@ def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str) -> 
 
 Uploads = dict[str, tuple[str, bytes, str]]
 """Multipart files for httpx: field name → (file name, content, media type)."""
+Observation = tuple[BikeState, CameraPose, Frame | None, Uploads | None]
+"""A state, its camera, its frame (None where none is drawn) and the /riskmap uploads of it (None where no map is
+made this step)."""
 
 
 def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
@@ -160,21 +175,21 @@ def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
 def plan_body(
     state: BikeState,
     goal: tuple[float, float],
-    frame: Frame,
+    camera: CameraPose,
     riskmap_id: str | None,
     desired_speed: float,
     steer_rate: float | None = None,
 ) -> dict[str, object]:
-    """The /plan JSON for ``state``, with the camera of ``frame`` (the one ``riskmap_id`` was made from) and the
+    """The /plan JSON for ``state``, with ``camera`` (that of the frame ``riskmap_id`` was made from) and the
     steering rate the rider is following (the last recommendation), if any."""
-    k = frame.intrinsics
+    k = camera.intrinsics
     body: dict[str, object] = {
         "state": {name: float(getattr(state, name)) for name in ("x", "y", "yaw", "steer", "lean")}
         | {"v": max(float(state.v), 0.0)}
         | ({} if steer_rate is None else {"steer_rate": float(steer_rate)}),
         "goal": {"x": float(goal[0]), "y": float(goal[1])},
         "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
-        "extrinsics": np.asarray(frame.extrinsics.matrix).tolist(),
+        "extrinsics": np.asarray(camera.extrinsics.matrix).tolist(),
         "planner": {"desired_speed": float(desired_speed)},
     }
     if riskmap_id is not None:
@@ -225,11 +240,15 @@ class ClosedLoop:
         def maps_at(step: int) -> bool:
             return method != "dwa" and step % settings.riskmap_every == 0
 
-        def observation(state: BikeState, step: int) -> tuple[BikeState, Frame, Uploads | None]:
+        def observation(state: BikeState, step: int) -> Observation:
+            # A frame is drawn where a map is made of it or an observer shows it (plain DWA uses no image).
+            if not (maps_at(step) or self.on_step is not None):
+                return state, environment.camera(), None, None
             frame = environment.observe()
-            return state, frame, riskmap_files(frame, environment.jpeg_quality) if maps_at(step) else None
+            uploads = riskmap_files(frame, environment.jpeg_quality) if maps_at(step) else None
+            return state, frame.camera, frame, uploads
 
-        def advance(applied: tuple[float, float], step: int) -> tuple[BikeState, Frame, Uploads | None]:
+        def advance(applied: tuple[float, float], step: int) -> Observation:
             return observation(environment.step(*applied, settings.dt_s), step)
 
         goal_s, _ = environment.road.to_road(*environment.goal)
@@ -239,7 +258,7 @@ class ClosedLoop:
         steer_rate: float | None = None
         steps = math.ceil(settings.max_time_s / settings.dt_s)
         started = time.perf_counter()
-        state, frame, uploads = observation(environment.state(), 0)
+        state, camera, frame, uploads = observation(environment.state(), 0)
         with (
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-environment") as ahead,
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-riskmap") as mapper,
@@ -252,7 +271,7 @@ class ClosedLoop:
                 # change with the overlap.
                 upcoming = ahead.submit(advance, rider.apply(t), step + 1) if rider.lags else None
                 mapping = None
-                if uploads is not None:
+                if uploads is not None and frame is not None:
                     scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
                     mapping = mapper.submit(self._riskmap, uploads, frame, state, method, scene_id)
                     if not settings.pipeline or riskmap is None:  # the first plan waits for a map
@@ -260,16 +279,18 @@ class ClosedLoop:
                 # /plan samples the map in the camera of the frame the map was made from.
                 planned_in = map_frame or frame
                 riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
-                body = plan_body(state, environment.goal, planned_in, riskmap_id, desired, steer_rate)
+                plan_camera = camera if planned_in is None else planned_in.camera
+                body = plan_body(state, environment.goal, plan_camera, riskmap_id, desired, steer_rate)
                 answer = self._plan(body)
                 accel, steer_rate = answer["a"], answer["delta_dot"]
                 if self.on_step is not None:
+                    assert planned_in is not None  # frames are drawn for an observer
                     self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
                 rider.recommend(t, accel, steer_rate)
                 if mapping is not None:  # the next step plans on this frame's map
                     riskmap, map_frame = mapping.result(), frame
                 previous_yaw = state.yaw
-                state, frame, uploads = upcoming.result() if upcoming else advance(rider.apply(t), step + 1)
+                state, camera, frame, uploads = upcoming.result() if upcoming else advance(rider.apply(t), step + 1)
                 yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
                 rows.append(
                     (

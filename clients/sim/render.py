@@ -53,6 +53,14 @@ _PANEL_HALF_THICKNESS_M = 0.02
 
 
 @dataclass(frozen=True)
+class CameraPose:
+    """A camera's projection and its pose: what /plan is told of the frame its risk map was made from."""
+
+    intrinsics: Intrinsics
+    extrinsics: Extrinsics
+
+
+@dataclass(frozen=True)
 class Frame:
     image: np.ndarray
     """(H, W, 3) uint8 BGR."""
@@ -65,6 +73,10 @@ class Frame:
     off_road: np.ndarray | None = None
     """(H, W) bool: the pixels that see the ground beyond the asphalt's edges (shoulder, verge); None where the
     world does not say."""
+
+    @property
+    def camera(self) -> CameraPose:
+        return CameraPose(self.intrinsics, self.extrinsics)
 
 
 @dataclass(frozen=True)
@@ -193,7 +205,7 @@ class Renderer:
     ) -> Frame:
         """The frame from a bike at ``(x, y, yaw)`` leaned by ``lean``; sensor noise is drawn from ``rng`` (none
         without one), and ``jpeg`` round-trips the image through the appearance's JPEG quality."""
-        extrinsics = extrinsics_from_mount(self.mount, x, y, yaw, lean)
+        extrinsics = self.camera(x, y, yaw, lean).extrinsics
         center = extrinsics.camera_center.astype(np.float32)
         rays = self._world_rays(extrinsics.rotation.astype(np.float32))
         depth = _ground_depth(center, rays[2])
@@ -227,6 +239,10 @@ class Renderer:
         off_road = np.zeros(depth.shape, dtype=bool)
         off_road[top:] = band_off_road & (band_depth > 0)  # with the depth cones and signs have set
         return Frame(image, depth, instances, extrinsics, self.intrinsics, off_road)
+
+    def camera(self, x: float, y: float, yaw: float, lean: float = 0.0) -> CameraPose:
+        """The camera of a bike at ``(x, y, yaw)`` leaned by ``lean``, without drawing its frame."""
+        return CameraPose(self.intrinsics, extrinsics_from_mount(self.mount, x, y, yaw, lean))
 
     def _world_rays(self, rotation: np.ndarray) -> np.ndarray:
         """(3, H, W) world directions of the camera rays (x, y, 1): R^T applied to each. Their x and y terms vary

@@ -65,6 +65,26 @@ def test_advancing_the_bike_while_the_service_plans_changes_no_result(short_scen
     assert paths[0] == paths[1] and len(paths[0][0]) > 40
 
 
+def test_plain_dwa_draws_no_frames_and_rides_as_when_they_are_drawn_for_an_observer(
+    short_scenario: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """Plain DWA uses no image, so none is drawn unless an observer shows it; the camera's noise has its own
+    stream, so the trial is the same either way."""
+    scenario = load_scenario(short_scenario)
+    drawn: list[int] = []
+    observe = SimEnvironment.observe
+    monkeypatch.setattr(SimEnvironment, "observe", lambda self: drawn.append(1) or observe(self))
+    paths, counts = [], []
+    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+        for on_step in (None, lambda view: None):
+            drawn.clear()
+            outcome = ClosedLoop(client, LoopSettings(max_time_s=3.0), on_step=on_step).run(scenario, 0, "dwa")
+            paths.append((outcome.record.x, outcome.record.y, outcome.record.lean))
+            counts.append(len(drawn))
+    assert counts[0] == 0 and counts[1] == len(paths[1][0]) + 1  # every state's frame, the first one's too
+    assert paths[0] == paths[1] and len(paths[0][0]) == 60
+
+
 def test_eval_writes_a_table_i_shaped_table_results_and_figures(short_scenario: Path, tmp_path: Path):
     report = run_eval([short_scenario], ["dwa", "full"], trials=1, settings=LoopSettings(max_time_s=8.0))
     assert [(e["scenario"], e["method"]) for e in report["entries"]] == [
