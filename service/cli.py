@@ -1,5 +1,6 @@
 """The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``tour``, ``sim``, ``eval``, ``perception``,
-``carla``, ``loadtest``, and ``bench planner``, ``bench http``, ``bench budget`` and ``bench overload``."""
+``carla``, ``loadtest``, and ``bench planner``, ``bench http``, ``bench budget``, ``bench step`` and
+``bench overload``."""
 
 from __future__ import annotations
 
@@ -109,6 +110,8 @@ def _parser() -> argparse.ArgumentParser:
     budget.add_argument("--requests", type=int, default=300, help="timed requests per concurrency-1 figure")
     budget.add_argument("--device", default="cpu", help="torch device of the in-process figures (default: cpu)")
     budget.add_argument("--json", action="store_true", help="print one JSON object")
+    step = targets.add_parser("step", help="one closed-loop step's CPU cost, stage by stage, on simulator frames")
+    step.add_argument("--frames", type=int, default=40, help="frames per paper scenario (default: 40)")
     overload = targets.add_parser("overload", help="2x the highest sustainable rate: shedding, memory, recovery")
     overload.add_argument("--url", help="a running service (its memory is then not reported)")
     overload.add_argument("--endpoint", choices=ENDPOINTS, default="mix")
@@ -204,6 +207,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         from service.bench.overload import run_overload
 
         print(json.dumps(run_overload(args.url, args.endpoint, args.rate, args.duration, args.target_ms)))
+        return 0
+    if args.target == "step":
+        from service.bench.step import run_step_benchmark
+
+        print(json.dumps(run_step_benchmark(max(1, args.frames))))
         return 0
     if args.target == "http":
         from service.bench.http import run_http_benchmark

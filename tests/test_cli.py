@@ -29,3 +29,12 @@ def test_tour_exercises_the_three_endpoints_and_only_the_risk_maps_avoid_the_pot
     plans = report["plans"]
     assert plans["dwa"]["body_touches_pothole"]
     assert not plans["full"]["body_touches_pothole"] and not plans["no-vlm"]["body_touches_pothole"]
+
+
+def test_bench_step_prints_every_stages_median(capsys):
+    assert main(["bench", "step", "--frames", "1"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["frames"] == 3
+    stages = report["median_ms"]
+    assert {"render", "decode_depth", "riskmap_engine", "road_plane", "relief", "encode_cost_png"} <= set(stages)
+    assert all(value > 0 for value in stages.values())
