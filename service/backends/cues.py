@@ -164,7 +164,7 @@ def _road_level(lightness: np.ndarray) -> np.ndarray:
     Rows, not a 2-D window, so that perspective (haze and sheen rising towards the horizon) is followed and the
     sky above the horizon cannot leak into the level of the road below it.
     """
-    ordered = np.sort(lightness, axis=1, kind="stable")  # a radix sort for 8-bit levels, unlike np.median's
+    ordered = np.sort(lightness, axis=1, kind="stable")  # a radix sort for 8-bit levels, faster than a partition
     width = lightness.shape[1]
     middle = (ordered[:, (width - 1) // 2].astype(np.float32) + ordered[:, width // 2]) / 2
     return middle[:, None]
