@@ -329,6 +329,8 @@ class Renderer:
 
     def _texture(self, appearance: Appearance, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, ...]:
         """Grain, wear and shadow fields sampled (bilinear, wrapping) at world points."""
+        if gx.size == 0:  # no ground in view (a camera pitched up): OpenCV's remap refuses an empty map
+            return tuple(np.empty_like(gx) for _ in self._tile)
         maps = []
         for coordinate, shift in zip((gx, gy), appearance.texture_shift_m):
             cells = np.add(coordinate, shift)

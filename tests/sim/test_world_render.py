@@ -200,3 +200,12 @@ def test_find_cues_sees_the_paper_pothole_from_ten_metres() -> None:
     )
     seen = frame.instances == 1
     assert any(cue.kind == "pothole" and (cue.mask & seen).any() for cue in find_cues(frame.image))
+
+
+def test_a_camera_that_sees_no_ground_renders_sky() -> None:
+    skyward = Renderer(INTRINSICS, CameraMount(height=1.2, pitch=-math.radians(60.0)))
+    frame = skyward.render(World(STRAIGHT, ()), Appearance(), 0.0, 0.0, 0.0)
+    assert not frame.depth.any() and not frame.instances.any()
+    assert frame.off_road is not None and not frame.off_road.any()
+    blue_over_red = frame.image[..., 0].astype(int) - frame.image[..., 2]
+    assert (blue_over_red >= 0).all() and blue_over_red[0].mean() > blue_over_red[-1].mean()  # bluer upwards
