@@ -146,12 +146,24 @@ function showReason(reason, segmenter, summary) {
   $("#summary").textContent = summary || "–";
 }
 
-/** view: {image, intrinsics, extrinsics, plan, hazards, reason, segmenter?, summary?}, from either source. */
+/** Where the map says the road ends: every pixel off it costs at least off_road_cost. */
+function showRoad(road) {
+  if (!road) {
+    $("#road-surface").textContent = "–";
+    return;
+  }
+  const share = `${(road.off_road_ratio * 100).toFixed(0)} % of the frame off it, costing at least ` +
+    road.off_road_cost.toFixed(2);
+  $("#road-surface").textContent = `${road.source}: ` + (road.seen ? `seen; ${share}` : "not seen, nothing marked");
+}
+
+/** view: {image, intrinsics, extrinsics, plan, hazards, reason, road, segmenter?, summary?}, from either source. */
 async function show(view) {
   const token = ++shown;
   showAction(view.plan);
   showHazards(view.hazards, view.reason ? view.reason.hazards : []);
   showReason(view.reason, view.segmenter, view.summary);
+  showRoad(view.road);
   const image = $("#frame-image");
   image.src = view.image;
   try {
@@ -218,6 +230,7 @@ async function analyse(event) {
       plan,
       hazards: riskmap.hazards,
       reason,
+      road: riskmap.road,
       segmenter: riskmap.segmenter,
       summary: reason.summary,
     });
@@ -259,6 +272,7 @@ function feedView(entry) {
     plan: entry.plan,
     hazards: entry.hazards,
     reason: entry.reason,
+    road: entry.road,
   };
 }
 

@@ -50,6 +50,7 @@ def feed_post(view: StepView) -> dict[str, object]:
             for hazard in riskmap["hazards"]
         ]
         post["reason"] = _reason(riskmap)
+        post["road"] = riskmap["road"]
     return post
 
 

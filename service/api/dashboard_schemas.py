@@ -69,6 +69,15 @@ class FeedReason(StrictModel):
     hazards: list[HazardIn] = Field(default_factory=list, max_length=MAX_FEED_HAZARDS)
 
 
+class FeedRoad(StrictModel):
+    """What the risk map marked off the road surface (the /riskmap answer's ``road``)."""
+
+    source: str = Field(min_length=1, max_length=64)
+    seen: bool
+    off_road_ratio: FiniteFloat = Field(ge=0.0, le=1.0)
+    off_road_cost: FiniteFloat = Field(ge=0.0)
+
+
 class FeedPost(StrictModel):
     """One control step of a closed loop, as a publisher posts it (``aras sim --publish``)."""
 
@@ -89,6 +98,7 @@ class FeedPost(StrictModel):
     plan: FeedPlan
     hazards: list[FeedFactors] = Field(default_factory=list, max_length=MAX_FEED_HAZARDS)
     reason: FeedReason | None = None
+    road: FeedRoad | None = Field(None, description="None without a risk map, or with the road surface not looked for.")
 
 
 class FeedEntry(FeedPost):

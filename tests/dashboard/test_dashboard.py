@@ -90,6 +90,7 @@ def test_an_uploaded_frame_shows_the_heat_overlay_trajectory_hazards_and_the_api
     assert overlay.evaluate("img => img.complete && img.naturalWidth") == 640
     expect(page.locator("#hazards tbody tr.hazard").filter(has_text="pothole").first).to_be_visible()
     expect(page.locator("#reasoner-model")).to_contain_text("heuristic")  # the embedded default, not a VLM
+    expect(page.locator("#road-surface")).to_contain_text(re.compile(r"classical-cv: seen; \d+ % of the frame off it"))
 
     answer = _api_answer(api, image, depth)
     throttle, steer = page.locator("#action-throttle"), page.locator("#action-steer")
@@ -131,6 +132,7 @@ def test_the_watch_view_follows_aras_sim_publish(page: Page, service_url: str, s
         )
         expect(page.locator("#feed-run")).to_contain_text("dashboard-paper-1")
         expect(page.locator("#trajectory")).not_to_have_attribute("data-points", "0")
+        expect(page.locator("#road-surface")).to_contain_text("classical-cv: seen")
         screenshot(page, tmp_path, "dashboard-watch.png")
         out, err = sim.communicate(timeout=120)
     finally:

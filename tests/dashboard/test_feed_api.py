@@ -61,6 +61,10 @@ def test_the_feed_keeps_the_latest_post_only(api: httpx.Client):
         ({"plan": {"a": 0.0, "delta_dot": 0.0, "trajectory": [{"x": 0.0, "y": 0.0}] * 513, "feasible": True}}, None),
         ({"frame_jpeg": "not base64!"}, "frame_jpeg"),
         ({"frames": []}, "frames"),
+        (
+            {"road": {"source": "classical-cv", "seen": True, "off_road_ratio": 1.5, "off_road_cost": 1.0}},
+            "road.off_road_ratio",
+        ),
     ],
 )
 def test_the_feed_refuses_bad_posts(api: httpx.Client, changes: dict[str, object], field: str | None):
