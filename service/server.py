@@ -102,7 +102,8 @@ STARTUP_TIMEOUT_S = 120.0
 class Served:
     url: str
     pid: int | None
-    """The server's process id when this benchmark started it (its memory can then be read), else None."""
+    """The server's process id when ``serving_in_process`` started it (its memory can then be read), else
+    None."""
 
 
 @contextmanager

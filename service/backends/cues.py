@@ -128,8 +128,8 @@ def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potho
     ROAD_TOP)."""
     lab = cv2.cvtColor(blurred, cv2.COLOR_BGR2Lab)
     lightness = lab[..., 0]
-    a, b = (lab[..., channel].astype(np.int32) - 128 for channel in (1, 2))
-    grey = a * a + b * b < _MAX_GREY_CHROMA**2  # chroma below the bound, in integers (a and b are whole levels)
+    b = lab[..., 2].astype(np.int32) - 128
+    grey = chroma_squared(lab) < _MAX_GREY_CHROMA**2
     contrast = lightness.astype(np.float32) - _road_level(lightness)
     density = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
     findings: list[_Finding] = []
@@ -205,6 +205,13 @@ def _regions(candidates: np.ndarray, scale: _Scale, drop_top: bool) -> list[np.n
     areas = np.bincount(labels.ravel(), minlength=count)
     topmost = set(np.unique(labels[0]).tolist()) if drop_top else set()
     return [labels == index for index in range(1, count) if areas[index] >= scale.min_area and index not in topmost]
+
+
+def chroma_squared(lab: np.ndarray) -> np.ndarray:
+    """The squared Lab chroma (a² + b², centred) of an 8-bit Lab image, in whole numbers: compared with a bound's
+    square, it gives what the float chroma would, several times faster."""
+    a, b = (lab[..., channel].astype(np.int32) - 128 for channel in (1, 2))
+    return a * a + b * b
 
 
 def _contrast_strength(contrast: np.ndarray, region: np.ndarray) -> float:

@@ -22,6 +22,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from service.backends.cues import chroma_squared
+
 SOURCE = "classical-cv"
 """How the road was found, as the API reports it."""
 MAX_ASPHALT_CHROMA = 4.0
@@ -42,8 +44,7 @@ def off_road_mask(frame: np.ndarray) -> np.ndarray | None:
         size = (_WORK_WIDTH, max(1, round(height * _WORK_WIDTH / width)))
         work = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
     lab = cv2.cvtColor(cv2.GaussianBlur(work, (0, 0), _BLUR_SIGMA), cv2.COLOR_BGR2Lab)
-    a, b = (lab[..., channel].astype(np.float32) - 128.0 for channel in (1, 2))
-    grey = (np.hypot(a, b) <= MAX_ASPHALT_CHROMA).astype(np.uint8)
+    grey = (chroma_squared(lab) <= MAX_ASPHALT_CHROMA**2).astype(np.uint8)
     grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, _KERNEL)  # isolated grey specks in a verge are not road
     count, labels = cv2.connectedComponents(grey, connectivity=4)
     bottom = labels[-max(1, round(_BOTTOM_ROWS * labels.shape[0])) :]
