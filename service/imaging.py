@@ -1,11 +1,13 @@
 """Image bytes in and out of the HTTP layer: header probing, guarded decoding, and the risk-map encodings.
 
 Uploads are refused on their header alone (size, format) before any pixel is decoded, so a small file that
-claims a huge canvas (a decompression bomb) costs nothing. Only JPEG and PNG are accepted.
+claims a huge canvas (a decompression bomb) costs nothing. Frames are JPEG or PNG; depth is a 16-bit PNG or a
+16-bit binary PGM (uncompressed: nothing to inflate on either side, for a client on the same machine or network).
 """
 
 from __future__ import annotations
 
+import re
 import zlib
 from dataclasses import dataclass
 
@@ -40,7 +42,15 @@ _OTHER_FORMATS = (
     (b"\xff\x4f\xff\x51", 0, "JPEG 2000"),
 )
 
-DEPTH_ENCODING = "a single-channel 16-bit PNG of z-depth along the optical axis in millimetres, 0 = missing"
+DEPTH_ENCODING = (
+    "a single-channel 16-bit PNG or 16-bit binary PGM (P5, maxval 65535) of z-depth along the optical axis in "
+    "millimetres, 0 = missing"
+)
+_PGM_MAGIC = b"P5"
+_PGM_HEADER = re.compile(rb"P5\s+(\d{1,9})\s+(\d{1,9})\s+(\d{1,9})\s")
+"""Magic, width, height, maxval, and the one whitespace byte after which the samples start."""
+_PGM_MAX_HEADER = 64
+"""Bytes a PGM header may take: more is not a sane depth image."""
 
 
 class ImageError(Exception):
@@ -134,21 +144,25 @@ def _png_has_iend(data: bytes) -> bool:
     return False
 
 
+def _check_size(width: int, height: int, field: str, max_pixels: int | None) -> None:
+    if width == 0 or height == 0:
+        raise ImageError("empty_image", field, f"the image is {width}x{height} pixels; it must not be empty")
+    if max_pixels is not None and width * height > max_pixels:
+        raise ImageError(
+            "too_many_pixels",
+            field,
+            f"the image is {width}x{height} = {width * height} pixels, more than the limit of {max_pixels}; "
+            "downscale it before sending",
+        )
+
+
 def _guard(data: bytes, field: str, max_pixels: int | None) -> ImageInfo:
     """Everything that can be checked without decoding: format, size limits, and a complete file.
 
     OpenCV decodes truncated files silently (grey or black below the cut), hence the end-marker checks.
     """
     info = probe_image(data, field)
-    if info.width == 0 or info.height == 0:
-        raise ImageError("empty_image", field, f"the image is {info.width}x{info.height} pixels; it must not be empty")
-    if max_pixels is not None and info.width * info.height > max_pixels:
-        raise ImageError(
-            "too_many_pixels",
-            field,
-            f"the image is {info.width}x{info.height} = {info.width * info.height} pixels, more than the limit of "
-            f"{max_pixels}; downscale it before sending",
-        )
+    _check_size(info.width, info.height, field, max_pixels)
     if info.format == "jpeg" and not data.rstrip(b"\x00").endswith(_JPEG_EOI):
         raise ImageError("truncated_image", field, "the JPEG ends before its end-of-image marker (truncated upload?)")
     if info.format == "png" and not _png_has_iend(data):
@@ -197,16 +211,41 @@ def _describe(info: ImageInfo, image: np.ndarray) -> str:
 def decode_depth(data: bytes, field: str, max_pixels: int) -> np.ndarray:
     """A depth upload as (H, W) float32 metres; 0.0 where depth is missing.
 
-    Encoding: a single-channel 16-bit PNG of z-depth along the optical axis (not the distance along the ray)
-    in millimetres, 0 = missing; so depth_m = value / 1000, from 1 mm up to 65.535 m.
+    Encoding: a single-channel 16-bit PNG, or a 16-bit binary PGM, of z-depth along the optical axis (not the
+    distance along the ray) in millimetres, 0 = missing; so depth_m = value / 1000, from 1 mm up to 65.535 m.
     """
-    info = probe_image(data, field)
-    if info.format != "png":
-        raise ImageError("bad_depth", field, f"got a {info.format.upper()}; depth must be {DEPTH_ENCODING}")
-    _, image = _decode(data, field, max_pixels, cv2.IMREAD_UNCHANGED)
-    if not _gray16(image):
-        raise ImageError("bad_depth", field, f"got {_describe(info, image)}; depth must be {DEPTH_ENCODING}")
-    return image.astype(np.float32) / np.float32(1000.0)
+    if data.startswith(_PGM_MAGIC):
+        millimetres = _decode_pgm16(data, field, max_pixels)
+    else:
+        info = probe_image(data, field)
+        if info.format != "png":
+            raise ImageError("bad_depth", field, f"got a {info.format.upper()}; depth must be {DEPTH_ENCODING}")
+        _, millimetres = _decode(data, field, max_pixels, cv2.IMREAD_UNCHANGED)
+        if not _gray16(millimetres):
+            raise ImageError("bad_depth", field, f"got {_describe(info, millimetres)}; depth must be {DEPTH_ENCODING}")
+    return millimetres.astype(np.float32) / np.float32(1000.0)
+
+
+def _decode_pgm16(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+    """A binary PGM's (H, W) uint16 pixels (big-endian, as Netpbm stores 16-bit samples), read strictly: magic,
+    width, height and maxval separated by whitespace (no comments), one whitespace byte, then exactly
+    width · height samples."""
+    header = _PGM_HEADER.match(data[:_PGM_MAX_HEADER])
+    if header is None:
+        raise ImageError(
+            "bad_depth", field, f"the PGM header is not 'P5 width height maxval'; depth must be {DEPTH_ENCODING}"
+        )
+    width, height, maxval = (int(value) for value in header.groups())
+    if maxval != 65535:
+        raise ImageError("bad_depth", field, f"got a PGM with maxval {maxval}; depth must be {DEPTH_ENCODING}")
+    _check_size(width, height, field, max_pixels)
+    expected, sent = width * height * 2, len(data) - header.end()
+    if sent < expected:
+        message = f"the PGM ends after {sent} of its {expected} bytes of samples (truncated upload?)"
+        raise ImageError("truncated_image", field, message)
+    if sent > expected:
+        raise ImageError("bad_depth", field, f"the PGM has {sent - expected} bytes after its {width}x{height} samples")
+    return np.frombuffer(data, ">u2", width * height, header.end()).reshape(height, width)
 
 
 def _encode_png(image: np.ndarray) -> bytes:
@@ -227,12 +266,25 @@ def _rounded_uint16(values: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(values, 0.0, 65535.0, out=values), out=values).astype(np.uint16)
 
 
-def encode_depth_png(depth_m: np.ndarray) -> bytes:
-    """The inverse of decode_depth: metres to millimetres, clipped to [0, 65535]; NaN and <= 0 become missing."""
+def _depth_millimetres(depth_m: np.ndarray) -> np.ndarray:
+    """Metres to whole millimetres, clipped to [0, 65535]; NaN and <= 0 become 0 (missing)."""
     _require_2d("depth_m", depth_m)
     millimetres = np.asarray(depth_m, dtype=np.float64) * 1000.0
-    np.nan_to_num(millimetres, copy=False, nan=0.0, posinf=65535.0)
-    return _encode_png(_rounded_uint16(millimetres))
+    millimetres[np.isnan(millimetres)] = 0.0  # infinities are clipped to the range's ends
+    return _rounded_uint16(millimetres)
+
+
+def encode_depth_png(depth_m: np.ndarray) -> bytes:
+    """The inverse of decode_depth, as a 16-bit PNG: small, for uploads over a slow link."""
+    return _encode_png(_depth_millimetres(depth_m))
+
+
+def encode_depth_pgm(depth_m: np.ndarray) -> bytes:
+    """The inverse of decode_depth, as a 16-bit binary PGM: about 0.45 MB for 640x360 but nothing to compress or
+    inflate, for a client next to the service."""
+    millimetres = _depth_millimetres(depth_m)
+    height, width = millimetres.shape
+    return b"%s\n%d %d\n65535\n" % (_PGM_MAGIC, width, height) + millimetres.astype(">u2").tobytes()
 
 
 def _require_max_cost(max_cost: float) -> None:

@@ -25,7 +25,7 @@ from clients.sim.rider import Rider
 from clients.sim.scenario import Scenario, Trial
 from clients.sim.world import Hazard, Road
 from service.core.dynamics import BikeParams
-from service.imaging import encode_depth_png, encode_jpeg
+from service.imaging import encode_depth_pgm, encode_jpeg
 
 Method = Literal["dwa", "no-vlm", "full"]
 METHODS: tuple[Method, ...] = ("dwa", "no-vlm", "full")
@@ -165,10 +165,11 @@ made this step)."""
 
 
 def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
-    """The /riskmap uploads: the frame as JPEG and its depth as a 16-bit millimetre PNG."""
+    """The /riskmap uploads: the frame as JPEG and its depth as a 16-bit millimetre PGM (uncompressed: the
+    simulator and the service share a machine, and a PNG would cost both of them a few milliseconds a step)."""
     return {
         "image": ("frame.jpg", encode_jpeg(frame.image, jpeg_quality), "image/jpeg"),
-        "depth": ("depth.png", encode_depth_png(frame.depth), "image/png"),
+        "depth": ("depth.pgm", encode_depth_pgm(frame.depth), "image/x-portable-graymap"),
     }
 
 

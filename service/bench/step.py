@@ -25,7 +25,7 @@ from service.backends.relief import find_depressions
 from service.backends.road_surface import off_road_mask
 from service.core.fusion import FusionWeights
 from service.engine import DeviceEngine, LabelledRisk, RiskmapJob
-from service.imaging import decode_depth, decode_image, encode_depth_png, encode_jpeg, encode_png16
+from service.imaging import decode_depth, decode_image, encode_depth_pgm, encode_jpeg, encode_png16
 from service.settings import Settings
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "clients" / "sim" / "scenarios"
@@ -55,9 +55,9 @@ def run_step_benchmark(frames_per_scenario: int = 40) -> dict[str, object]:
         for _ in range(frames_per_scenario):
             frame = timed("render", environment.observe)
             jpeg = timed("encode_jpeg", encode_jpeg, frame.image, environment.jpeg_quality)
-            depth_png = timed("encode_depth_png", encode_depth_png, frame.depth)
+            depth_pgm = timed("encode_depth", encode_depth_pgm, frame.depth)
             image = timed("decode_image", decode_image, jpeg, "image", _MAX_PIXELS)
-            depth = timed("decode_depth", decode_depth, depth_png, "depth", _MAX_PIXELS)
+            depth = timed("decode_depth", decode_depth, depth_pgm, "depth", _MAX_PIXELS)
             job = RiskmapJob(image, hazards, FusionWeights(), depth, frame.intrinsics)
             (outcome,) = timed("riskmap_engine", engine.riskmap, [job])
             # The stages inside it, each on its own (a MetricDepth fits its geometry once, on first use).

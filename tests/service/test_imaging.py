@@ -16,6 +16,7 @@ from service.imaging import (
     decode_depth,
     decode_image,
     decode_png16,
+    encode_depth_pgm,
     encode_depth_png,
     encode_jpeg,
     encode_png16,
@@ -268,6 +269,38 @@ def test_depth_in_any_other_encoding_is_refused(data: bytes, got: str):
 
 def test_depth_uploads_get_the_same_guards_as_frames(no_decoding: None):
     assert _error(decode_depth, _png_header_only(100_000, 100_000), "depth", LIMIT).status == 413
+
+
+def test_pgm_depth_decodes_to_what_png_depth_does():
+    depth = np.random.default_rng(6).uniform(0.3, 70.0, (H, W)).astype(np.float32)
+    depth[0, :3] = [np.nan, -1.0, np.inf]
+    data = encode_depth_pgm(depth)
+    assert data.startswith(b"P5\n%d %d\n65535\n" % (W, H))
+    from_png = decode_depth(encode_depth_png(depth), "depth", LIMIT)
+    np.testing.assert_array_equal(decode_depth(data, "depth", LIMIT), from_png)
+    np.testing.assert_array_equal(from_png[0, :3], np.float32([0.0, 0.0, 65.535]))
+
+
+def _pgm(header: bytes, samples: int) -> bytes:
+    return header + np.arange(samples, dtype=">u2").tobytes()
+
+
+@pytest.mark.parametrize(
+    ("data", "status", "code", "says"),
+    [
+        (_pgm(b"P5\n4 2\n255\n", 4), 400, "bad_depth", "maxval 255"),
+        (_pgm(b"P5\n# a comment\n4 2\n65535\n", 8), 400, "bad_depth", "'P5 width height maxval'"),
+        (_pgm(b"P5 four 2 65535\n", 8), 400, "bad_depth", "'P5 width height maxval'"),
+        (_pgm(b"P5\n4 2\n65535\n", 7), 400, "truncated_image", "14 of its 16 bytes"),
+        (_pgm(b"P5\n4 2\n65535\n", 9), 400, "bad_depth", "2 bytes after its 4x2 samples"),
+        (_pgm(b"P5\n0 2\n65535\n", 0), 400, "empty_image", "0x2"),
+        (b"P5\n100000 100000\n65535\n", 413, "too_many_pixels", "100000x100000"),
+    ],
+)
+def test_bad_pgm_depth_is_refused(no_decoding: None, data: bytes, status: int, code: str, says: str):
+    error = _error(decode_depth, data, "depth", LIMIT)
+    assert (error.status, error.code, error.field) == (status, code, "depth")
+    assert says in error.message
 
 
 # Risk-map encodings.

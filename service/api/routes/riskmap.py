@@ -30,7 +30,7 @@ from service.api.schemas import (
 from service.backends import road_surface
 from service.backends.base import ReasonedHazard
 from service.core.camera import Intrinsics
-from service.imaging import decode_depth, decode_image, encode_png16, heat_overlay
+from service.imaging import DEPTH_ENCODING, decode_depth, decode_image, encode_png16, heat_overlay
 from service.serving.riskmap import RiskmapAnswer, RiskmapInput, build_riskmap
 
 router = APIRouter(tags=["riskmap"])
@@ -42,8 +42,7 @@ _HAZARDS = TypeAdapter(list[HazardIn])
 DepthFile = Annotated[
     UploadFile | None,
     File(
-        description="Metric depth of the frame: a single-channel 16-bit PNG of z-depth along the optical axis in "
-        "millimetres, 0 = missing. Needs fx, fy, cx, cy."
+        description=f"Metric depth of the frame: {DEPTH_ENCODING}. Needs fx, fy, cx, cy."
     ),
 ]
 Focal = Annotated[FiniteFloat | None, Form(gt=0.0, description="Intrinsics in pixels; all four or none.")]
