@@ -146,13 +146,15 @@ def _number(value: float) -> str:
 
 
 def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str) -> dict[str, str]:
-    """The /riskmap form fields for a frame taken in ``state``."""
+    """The /riskmap form fields for a frame taken in ``state``; the map is used by its id only, so the answer
+    carries no PNG of it."""
     k = frame.intrinsics
     return {
         "speed": _number(max(state.v, 0.0)),
         "lean": _number(state.lean),
         "scene_id": scene_id,
         "mode": mode,
+        "png": "false",
         **{name: _number(getattr(k, name)) for name in ("fx", "fy", "cx", "cy")},
     }
 

@@ -131,7 +131,10 @@ class RiskmapResponse(ResponseModel):
     width: int
     height: int
     max_cost: float
-    png: str = Field(description="Base64 16-bit grayscale PNG; cost = value / 65535 · max_cost.")
+    png: str | None = Field(
+        description="Base64 16-bit grayscale PNG; cost = value / 65535 · max_cost. null where the request said "
+        "png=false."
+    )
     mode: Literal["full", "no-vlm"]
     segmenter: str
     hazards: list[HazardFactors]

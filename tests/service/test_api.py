@@ -103,6 +103,16 @@ def test_riskmap_png_decodes_to_the_frame_and_marks_the_pothole(live_server: Liv
     assert cv2.imdecode(np.frombuffer(view.content, np.uint8), cv2.IMREAD_UNCHANGED).shape == (height, width, 3)
 
 
+def test_riskmap_without_its_png_is_the_same_map_by_id(live_server: LiveServer, sample: Sample):
+    with_png = live_server.client.post("/riskmap", **_form(sample)).json()
+    without = live_server.client.post("/riskmap", **_form(sample, png="false")).json()
+    assert without["png"] is None and with_png["png"]
+    assert without["hazards"] == with_png["hazards"] and without["max_cost"] == with_png["max_cost"]
+    assert live_server.client.get(f"/riskmap/{without['riskmap_id']}.png").status_code == 200  # stored all the same
+    refused = live_server.client.post("/riskmap", **_form(sample, png="maybe"))
+    assert refused.status_code == 422 and refused.json()["error"]["field"] == "png"
+
+
 def test_riskmap_measures_the_depth_it_is_given(live_server: LiveServer, sample: Sample):
     form = _form(sample, **{key: repr(value) for key, value in sample.intrinsics.items()})
     form["files"]["depth"] = ("depth.png", encode_depth_png(sample.scene.depth), "image/png")

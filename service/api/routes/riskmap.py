@@ -35,15 +35,13 @@ from service.serving.riskmap import RiskmapAnswer, RiskmapInput, build_riskmap
 
 router = APIRouter(tags=["riskmap"])
 
-FIELDS = frozenset({"image", "speed", "lean", "scene_id", "depth", "fx", "fy", "cx", "cy", "hazards", "mode"})
+FIELDS = frozenset({"image", "speed", "lean", "scene_id", "depth", "fx", "fy", "cx", "cy", "hazards", "mode", "png"})
 MAX_HAZARDS = 32
 _HAZARDS = TypeAdapter(list[HazardIn])
 
 DepthFile = Annotated[
     UploadFile | None,
-    File(
-        description=f"Metric depth of the frame: {DEPTH_ENCODING}. Needs fx, fy, cx, cy."
-    ),
+    File(description=f"Metric depth of the frame: {DEPTH_ENCODING}. Needs fx, fy, cx, cy."),
 ]
 Focal = Annotated[FiniteFloat | None, Form(gt=0.0, description="Intrinsics in pixels; all four or none.")]
 Principal = Annotated[FiniteFloat | None, Form(description="Intrinsics in pixels; all four or none.")]
@@ -52,6 +50,13 @@ HazardsField = Annotated[
     Form(description="JSON list of hazards as /reason answers them ([{label, risk, reasoning}]): skips the reasoner."),
 ]
 ModeField = Annotated[Literal["full", "no-vlm"], Form(description="no-vlm: the paper's ablation, α_vlm = 0.")]
+PngField = Annotated[
+    bool,
+    Form(
+        description="false: the JSON answer's png is null. For a client that uses the map only by its riskmap_id "
+        "(as /plan does): the service then does not encode it."
+    ),
+]
 
 PNG_RESPONSE = {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}}
 
@@ -82,7 +87,7 @@ def _intrinsics(fx: float | None, fy: float | None, cx: float | None, cy: float 
     return Intrinsics(fx, fy, cx, cy)  # type: ignore[arg-type]
 
 
-def _response(answer: RiskmapAnswer, segmenter: str, started: float) -> RiskmapResponse:
+def _response(answer: RiskmapAnswer, segmenter: str, with_png: bool, started: float) -> RiskmapResponse:
     outcome, summary = answer.outcome, answer.reason
     height, width = outcome.cost.shape
     factors = [
@@ -108,7 +113,7 @@ def _response(answer: RiskmapAnswer, segmenter: str, started: float) -> RiskmapR
         width=width,
         height=height,
         max_cost=outcome.max_cost,
-        png=base64.b64encode(encode_png16(outcome.cost, outcome.max_cost)).decode(),
+        png=base64.b64encode(encode_png16(outcome.cost, outcome.max_cost)).decode() if with_png else None,
         mode=answer.mode,
         segmenter=segmenter,
         hazards=factors,
@@ -157,6 +162,7 @@ async def post_riskmap(
     cy: Principal = None,
     hazards: HazardsField = None,
     mode: ModeField = "full",
+    png: PngField = True,
 ) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
@@ -181,10 +187,10 @@ async def post_riskmap(
     request_input = RiskmapInput(data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode)
     answer = await build_riskmap(services, request_input, deadline)
     if "image/png" in request.headers.get("accept", ""):
-        png = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
+        raw = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
         headers = {"X-Riskmap-Id": answer.riskmap_id, "X-Max-Cost": repr(answer.outcome.max_cost)}
-        return Response(png, media_type="image/png", headers=headers)
-    return json_response(_response(answer, services.segmenter_name, started))
+        return Response(raw, media_type="image/png", headers=headers)
+    return json_response(_response(answer, services.segmenter_name, png, started))
 
 
 @router.get(
