@@ -135,10 +135,11 @@ class Appearance:
 
 
 @functools.cache
-def _texture_tile() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Periodic (TILE, TILE) float32 texture layers: fine grain, wear patches, shadow field (the last two ranked to
-    be uniform on [0, 1], so a threshold on them covers a known fraction of the ground). Separate planes, because
-    three one-channel remaps beat one three-channel remap and its split."""
+def _texture_tile() -> np.ndarray:
+    """Periodic (TILE, TILE, 4) float32 texture: fine grain, wear patches, shadow field (the last two ranked to be
+    uniform on [0, 1], so a threshold on them covers a known fraction of the ground) and an unused zero channel.
+    Interleaved, because OpenCV vectorizes four-float pixels: one remap of them is about twice as fast as three
+    one-channel remaps, strided planes and all."""
     rng = np.random.default_rng(20240611)
     grain = rng.random((_TILE, _TILE), dtype=np.float32)
     layers = [grain]
@@ -147,7 +148,8 @@ def _texture_tile() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ranks = np.empty(blurred.size, dtype=np.float32)
         ranks[np.argsort(blurred, axis=None)] = np.linspace(0.0, 1.0, blurred.size, dtype=np.float32)
         layers.append(ranks.reshape(blurred.shape))
-    return layers[0], layers[1], layers[2]
+    layers.append(np.zeros_like(grain))
+    return cv2.merge(layers)
 
 
 def _periodic_blur(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -160,7 +162,7 @@ def _nearest_grain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The texture tile's grain at world points, unfiltered: the hard-edged speckle of loose stones."""
     rows = np.floor(y / TEXTURE_CELL_M).astype(np.int64) % _TILE
     cols = np.floor(x / TEXTURE_CELL_M).astype(np.int64) % _TILE
-    return _texture_tile()[0][rows, cols]
+    return _texture_tile()[rows, cols, 0]
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -246,10 +248,12 @@ class Renderer:
 
     def _world_rays(self, rotation: np.ndarray) -> np.ndarray:
         """(3, H, W) world directions of the camera rays (x, y, 1): R^T applied to each. Their x and y terms vary
-        along one image axis only, so they are multiplied per column and per row before broadcasting."""
+        along one image axis only, so they are multiplied per column and per row before broadcasting. The row
+        term is copied out first: numpy adds a broadcast row to a plane far faster than a broadcast column."""
         rays = np.empty((3, self.height, self.width), dtype=np.float32)
         for j, ray in enumerate(rays):
-            np.add(self._ray_x * rotation[0, j], (self._ray_y * rotation[1, j])[:, None], out=ray)
+            np.copyto(ray, (self._ray_y * rotation[1, j])[:, None])
+            ray += self._ray_x * rotation[0, j]
             ray += rotation[2, j]
         return rays
 
@@ -330,13 +334,14 @@ class Renderer:
     def _texture(self, appearance: Appearance, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, ...]:
         """Grain, wear and shadow fields sampled (bilinear, wrapping) at world points."""
         if gx.size == 0:  # no ground in view (a camera pitched up): OpenCV's remap refuses an empty map
-            return tuple(np.empty_like(gx) for _ in self._tile)
+            return (np.empty_like(gx),) * 3
         maps = []
         for coordinate, shift in zip((gx, gy), appearance.texture_shift_m):
             cells = np.add(coordinate, shift)
             cells /= TEXTURE_CELL_M
             maps.append(_wrap(cells, _TILE))
-        return tuple(cv2.remap(layer, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP) for layer in self._tile)
+        fields = cv2.remap(self._tile, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        return fields[..., 0], fields[..., 1], fields[..., 2]
 
     def _paint_sky(self, colour: np.ndarray, up: np.ndarray, depth: np.ndarray, top: int) -> None:
         """Put sky, brightening from the horizon up, where rays see no ground: in all rows above ``top`` (which
