@@ -12,7 +12,8 @@ The rules, on a Gaussian-blurred frame in Lab (lightness L and chroma, 0..255 sc
 * puddle: at least 25 levels brighter than the road level, grey or sky-blue (a reflection), and smooth (few
   texture pixels); bright smooth regions that are elongated and steeper than 30° are taken for lane paint;
 * gravel: grey, near the road level, and dense texture: over 35 % of the pixels around have a Laplacian far
-  above the road's own noise, not counting strong edges (a pothole's rim, the horizon), which have one too;
+  above the road's own noise, not counting strong edges (a pothole's rim, the horizon) nor thin lines (lane paint
+  far off, a crack), which have one too; a line's gradients share one direction, loose stones' do not;
 * traffic cone: saturated orange or red (HSV hue ≤ 22 or ≥ 170 on OpenCV's 0..179 scale, S ≥ 130, V ≥ 110).
 
 Frames wider than 640 px are analysed at 640 px wide, the scale the thresholds were set at, and the masks scaled
@@ -46,6 +47,9 @@ _MAX_GREY_CHROMA = 25.0
 _SKY_BLUE = -5.0
 """Lab b (centred) below which a bright region's colour can be a reflection of the sky."""
 _GRAVEL_DENSITY = 0.35
+_LINE_COHERENCE = 0.75
+"""Coherence of the local gradients ((λ1 − λ2) / (λ1 + λ2))² of the structure tensor) above which texture runs
+along a line: near 1 beside a painted line, well below for isotropic stones."""
 _SMOOTH_DENSITY = 0.10
 _PAINT_ASPECT = 3.0
 _PAINT_MIN_ANGLE = math.radians(30.0)
@@ -131,7 +135,7 @@ def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potho
     b = lab[..., 2].astype(np.int32) - 128
     grey = chroma_squared(lab) < _MAX_GREY_CHROMA**2
     contrast = lightness.astype(np.float32) - _road_level(lightness)
-    density = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
+    density, stony = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
     findings: list[_Finding] = []
     if potholes:
         findings += [
@@ -144,8 +148,8 @@ def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potho
         for region in _regions(bright, scale, drop_top=True)
         if float(density[region].mean()) <= _SMOOTH_DENSITY and not _looks_like_paint(region)
     ]
-    rough = (density > _GRAVEL_DENSITY) & grey & (np.abs(contrast) < 2 * _CONTRAST)
-    findings += [("gravel", region, float(density[region].mean())) for region in _regions(rough, scale, drop_top=True)]
+    rough = (stony > _GRAVEL_DENSITY) & grey & (np.abs(contrast) < 2 * _CONTRAST)
+    findings += [("gravel", region, float(stony[region].mean())) for region in _regions(rough, scale, drop_top=True)]
     return findings
 
 
@@ -170,11 +174,13 @@ def _road_level(lightness: np.ndarray) -> np.ndarray:
     return middle[:, None]
 
 
-def _texture_density(lightness: np.ndarray, window: int) -> np.ndarray:
-    """Fraction of pixels in each window that are fine texture.
+def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fraction of pixels in each window that are fine texture: all of it (what smooth water lacks), and the part
+    not along a line (what gravel is made of).
 
     Texture is a Laplacian far above the road's typical (noise) response, away from strong edges: a pothole's
-    rim or the horizon also has a high Laplacian, but along a line, and a coarse gradient that texture lacks.
+    rim or the horizon also has a high Laplacian, but along a line, and a coarse gradient that texture lacks. A
+    thin line (paint far off) has no coarse gradient to speak of, but its fine gradients share one direction.
     """
     fine = cv2.GaussianBlur(lightness, (3, 3), 0)
     response = np.abs(cv2.Laplacian(fine, cv2.CV_16S))  # whole numbers: the 3x3 Laplacian of whole levels
@@ -183,8 +189,20 @@ def _texture_density(lightness: np.ndarray, window: int) -> np.ndarray:
     coarse = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), sigma)
     # Sobel's 3x3 kernel is 8x the derivative; a step of _CONTRAST levels peaks at _CONTRAST / (σ√(2π)).
     gradient = np.hypot(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1)) / 8.0
-    edge = gradient > _CONTRAST / (sigma * math.sqrt(2 * math.pi))
-    return cv2.blur((busy & ~edge).astype(np.float32), (window, window))
+    busy &= gradient <= _CONTRAST / (sigma * math.sqrt(2 * math.pi))
+    stones = busy & ~_along_lines(fine, _odd(window // 2))
+    density, stony = (cv2.blur(mask.astype(np.float32), (window, window)) for mask in (busy, stones))
+    return density, stony
+
+
+def _along_lines(image: np.ndarray, window: int) -> np.ndarray:
+    """Where the gradients in a window share one direction: the structure tensor's coherence above
+    _LINE_COHERENCE, compared without dividing ((λ1 − λ2)² against c · (λ1 + λ2)²)."""
+    dx, dy = (cv2.Sobel(image, cv2.CV_32F, *order) for order in ((1, 0), (0, 1)))
+    jxx, jyy, jxy = (cv2.blur(product, (window, window)) for product in (dx * dx, dy * dy, dx * dy))
+    trace = jxx + jyy
+    spread = jxx - jyy
+    return spread * spread + 4.0 * jxy * jxy > _LINE_COHERENCE * trace * trace
 
 
 def _median_count(values: np.ndarray) -> float:

@@ -161,6 +161,22 @@ def test_pothole_risk_rises_with_speed():
     assert fast > slow + 0.2
 
 
+def _with_far_edge_lines(frame: np.ndarray) -> np.ndarray:
+    """Thin painted lines towards the horizon, as a road's edge lines are seen far off: one or two pixels wide."""
+    frame = frame.copy()
+    for start, end, width in (((0, 300), (300, 185), 1), ((640, 320), (340, 185), 2)):
+        cv2.line(frame, start, end, (205, 205, 205), width, cv2.LINE_AA)
+    return frame
+
+
+def test_thin_lines_are_not_gravel_but_stones_beside_them_are():
+    lined = _jpeg(_with_far_edge_lines(_road()))
+    assert [cue.kind for cue in find_cues(lined)] == []
+    (gravel,) = [cue for cue in find_cues(_jpeg(_with_gravel(_with_far_edge_lines(_road())))) if cue.kind == "gravel"]
+    x, y, width, height = GRAVEL
+    assert x <= gravel.centroid[0] <= x + width and y <= gravel.centroid[1] <= y + height
+
+
 @pytest.mark.parametrize(("draw", "kind"), [(_with_puddle, "puddle"), (_with_gravel, "gravel")])
 def test_traction_hazards_get_riskier_with_lean(draw, kind: str):
     frame = draw(_road())
