@@ -1,6 +1,6 @@
 """The ``aras`` command line: ``serve``, ``openapi``, ``demo``, ``tour``, ``sim``, ``eval``, ``perception``,
-``carla``, ``loadtest``, and ``bench planner``, ``bench http``, ``bench budget``, ``bench step`` and
-``bench overload``."""
+``carla``, ``loadtest``, and ``bench planner``, ``bench http``, ``bench budget``, ``bench step``, ``bench loop``
+and ``bench overload``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from clients.sim.loop import LoopSettings
 
 
-def _loop_arguments(parser: argparse.ArgumentParser) -> None:
+def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> None:
     parser.add_argument(
         "--riskmap-every", type=int, default=1, help="a new risk map every K control steps (default: 1, every step)"
     )
@@ -29,9 +29,9 @@ def _loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jobs",
         type=_positive_int,
-        default=1,
-        help="trials driven at once against the service (default: 1). Each trial's control rate then shares the "
-        "machine; on 2 cores, 2 jobs finish about 1.1x sooner",
+        default=default_jobs,
+        help=f"trials driven at once against the service (default: {default_jobs}). Each trial's control rate then "
+        "shares the machine; on 2 cores, 2 jobs finish about 1.1x sooner",
     )
 
 
@@ -112,6 +112,11 @@ def _parser() -> argparse.ArgumentParser:
     budget.add_argument("--json", action="store_true", help="print one JSON object")
     step = targets.add_parser("step", help="one closed-loop step's CPU cost, stage by stage, on simulator frames")
     step.add_argument("--frames", type=int, default=40, help="frames per paper scenario (default: 40)")
+    loop = targets.add_parser("loop", help="CPU per closed-loop step over HTTP, service and simulator apart")
+    loop.add_argument("--scenario", help="a scenario JSON file (default: paper scenario 3)")
+    loop.add_argument("--method", choices=["dwa", "no-vlm", "full"], default="full")
+    loop.add_argument("--trials", type=_positive_int, default=4, help="trials driven (default: 4)")
+    _loop_arguments(loop, default_jobs=2)  # as the README's aras eval runs
     overload = targets.add_parser("overload", help="2x the highest sustainable rate: shedding, memory, recovery")
     overload.add_argument("--url", help="a running service (its memory is then not reported)")
     overload.add_argument("--endpoint", choices=ENDPOINTS, default="mix")
@@ -212,6 +217,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from service.bench.step import run_step_benchmark
 
         print(json.dumps(run_step_benchmark(max(1, args.frames))))
+        return 0
+    if args.target == "loop":
+        from service.bench.loop import DEFAULT_SCENARIO, run_loop_benchmark
+
+        scenario = args.scenario or DEFAULT_SCENARIO
+        print(json.dumps(run_loop_benchmark(scenario, args.method, args.trials, args.jobs, _loop_settings(args))))
         return 0
     if args.target == "http":
         from service.bench.http import run_http_benchmark

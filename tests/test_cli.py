@@ -1,4 +1,5 @@
 import json
+import os
 
 from service.cli import main
 
@@ -38,3 +39,11 @@ def test_bench_step_prints_every_stages_median(capsys):
     stages = report["median_ms"]
     assert {"render", "decode_depth", "riskmap_engine", "road_plane", "relief", "encode_cost_png"} <= set(stages)
     assert all(value > 0 for value in stages.values())
+
+
+def test_bench_loop_prints_the_cpu_of_each_side_per_step(capsys):
+    assert main(["bench", "loop", "--trials", "1", "--jobs", "1", "--riskmap-every", "4"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["trials"] == 1 and report["riskmap_every"] == 4 and report["steps"] > 100
+    assert report["service_cpu_ms_per_step"] > 0 and report["client_cpu_ms_per_step"] > 0
+    assert 0 < report["cores_busy"] <= (os.cpu_count() or 1)
