@@ -48,8 +48,8 @@ _SKY_BLUE = -5.0
 """Lab b (centred) below which a bright region's colour can be a reflection of the sky."""
 _GRAVEL_DENSITY = 0.35
 _LINE_COHERENCE = 0.75
-"""Coherence of the local gradients ((λ1 − λ2) / (λ1 + λ2))² of the structure tensor) above which texture runs
-along a line: near 1 beside a painted line, well below for isotropic stones."""
+"""The structure tensor's coherence, ((λ1 − λ2) / (λ1 + λ2))², above which texture runs along a line: near 1
+beside a painted line, well below it among scattered stones."""
 _SMOOTH_DENSITY = 0.10
 _PAINT_ASPECT = 3.0
 _PAINT_MIN_ANGLE = math.radians(30.0)
@@ -197,7 +197,8 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
 
 def _along_lines(image: np.ndarray, window: int) -> np.ndarray:
     """Where the gradients in a window share one direction: the structure tensor's coherence above
-    _LINE_COHERENCE, compared without dividing ((λ1 − λ2)² against c · (λ1 + λ2)²)."""
+    _LINE_COHERENCE, found by comparing (λ1 − λ2)² with c · (λ1 + λ2)² rather than dividing (flat windows, where
+    both are 0, are not lines)."""
     dx, dy = (cv2.Sobel(image, cv2.CV_32F, *order) for order in ((1, 0), (0, 1)))
     jxx, jyy, jxy = (cv2.blur(product, (window, window)) for product in (dx * dx, dy * dy, dx * dy))
     trace = jxx + jyy
