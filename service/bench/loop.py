@@ -16,15 +16,15 @@ from pathlib import Path
 
 import httpx
 
+from clients.sim.evaluate import PAPER_SCENARIOS
 from clients.sim.loop import ClosedLoop, LoopSettings, Method
 from clients.sim.metrics import aggregate
 from clients.sim.run import run_trials
 from clients.sim.scenario import load_scenario
 from service.server import serving_in_process
 
-DEFAULT_SCENARIO = (
-    Path(__file__).resolve().parents[2] / "clients" / "sim" / "scenarios" / "paper-3-large-pothole-with-cone.json"
-)
+DEFAULT_SCENARIO = PAPER_SCENARIOS[2]
+"""Paper scenario 3: a large pothole in the lane with a cone before it."""
 
 
 def process_cpu_s(pid: int) -> float:
