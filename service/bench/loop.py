@@ -9,7 +9,6 @@ is what bounds ``aras eval``'s time: its trials cannot finish sooner than their 
 
 from __future__ import annotations
 
-import os
 import resource
 import time
 from pathlib import Path
@@ -21,19 +20,11 @@ from clients.sim.loop import ClosedLoop, LoopSettings, Method
 from clients.sim.metrics import aggregate
 from clients.sim.run import run_trials
 from clients.sim.scenario import load_scenario
+from service.bench.served import process_cpu_s
 from service.server import serving_in_process
 
 DEFAULT_SCENARIO = PAPER_SCENARIOS[2]
 """Paper scenario 3: a large pothole in the lane with a cone before it."""
-
-
-def process_cpu_s(pid: int) -> float:
-    """User plus system CPU seconds a process has used so far, from /proc/PID/stat (Linux)."""
-    with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
-        # The fields after the command's closing parenthesis start at the third, the state; utime and stime are
-        # the 14th and 15th.
-        fields = stat.read().rpartition(")")[2].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _own_cpu_s() -> float:

@@ -1,7 +1,9 @@
-"""What a benchmark reads off the service it measures (``service.server.serving_in_process``): its memory and
-its Prometheus metrics."""
+"""What a benchmark reads off the service it measures (``service.server.serving_in_process``): its memory, its
+CPU time and its Prometheus metrics."""
 
 from __future__ import annotations
+
+import os
 
 import httpx
 from prometheus_client.parser import text_string_to_metric_families
@@ -16,6 +18,15 @@ def memory_kib(pid: int) -> dict[str, int]:
             if name in ("VmRSS", "VmHWM"):
                 fields[name] = int(value.split()[0])
     return fields
+
+
+def process_cpu_s(pid: int) -> float:
+    """User plus system CPU seconds a process has used so far, from /proc/PID/stat (Linux)."""
+    with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+        # The fields after the command's closing parenthesis start at the third, the state; utime and stime are
+        # the 14th and 15th.
+        fields = stat.read().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def metric_sample(text: str, name: str, **labels: str) -> float:
