@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -33,6 +34,16 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         help=f"trials driven at once against the service (default: {default_jobs}). Each trial's control rate then "
         "shares the machine; on 2 cores, 2 jobs finish 1.1-1.2x sooner (aras bench loop --jobs 1 / 2)",
     )
+    parser.add_argument(
+        "--replicas",
+        type=_positive_int,
+        help="processes of aras serve started for the run, each job slot keeping to one (default: one per job, up "
+        "to the machine's cores). Replicas share no interpreter lock: XXX",
+    )
+
+
+def _replicas(args: argparse.Namespace) -> int:
+    return args.replicas or min(args.jobs, os.cpu_count() or 1)
 
 
 def _positive_int(text: str) -> int:
@@ -65,13 +76,23 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--method", choices=["dwa", "no-vlm", "full"], default="full")
     sim.add_argument("--trials", type=int, help="default: the scenario's own count")
     sim.add_argument("--seed", type=int, help="default: the scenario's own seed")
-    sim.add_argument("--url", help="a running service; default: start one on the embedded defaults")
+    sim.add_argument(
+        "--url",
+        action="append",
+        default=[],
+        help="a running service (give several to spread the job slots over them); default: start --replicas",
+    )
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument("--publish", action="store_true", help="post every step to the service's feed for /dashboard/")
     _loop_arguments(sim)
     evaluation = commands.add_parser("eval", help="the paper's three scenarios x three methods, like its Table I")
     evaluation.add_argument("--trials", type=int, help="per scenario and method; default: each scenario's own")
-    evaluation.add_argument("--url", help="a running service; default: start one on the embedded defaults")
+    evaluation.add_argument(
+        "--url",
+        action="append",
+        default=[],
+        help="a running service (give several to spread the job slots over them); default: start --replicas",
+    )
     evaluation.add_argument("--out", default="eval-output", help="folder for results.json and the figures")
     evaluation.add_argument("--json", action="store_true", help="print one JSON object")
     _loop_arguments(evaluation)
@@ -155,6 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.json,
             publish=args.publish,
             jobs=args.jobs,
+            replicas=_replicas(args),
         )
         print_summary(report, args.json)
         return 0
@@ -166,10 +188,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         report, written = evaluate_and_write(
             Path(args.out),
             trials=args.trials,
-            url=args.url,
+            urls=args.url,
             settings=_loop_settings(args),
             progress=not args.json,
             jobs=args.jobs,
+            replicas=_replicas(args),
         )
         if args.json:
             print(
@@ -222,7 +245,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         from service.bench.loop import DEFAULT_SCENARIO, run_loop_benchmark
 
         scenario = args.scenario or DEFAULT_SCENARIO
-        print(json.dumps(run_loop_benchmark(scenario, args.method, args.trials, args.jobs, _loop_settings(args))))
+        print(
+            json.dumps(
+                run_loop_benchmark(scenario, args.method, args.trials, args.jobs, _loop_settings(args), _replicas(args))
+            )
+        )
         return 0
     if args.target == "http":
         from service.bench.http import run_http_benchmark

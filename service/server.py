@@ -3,6 +3,7 @@ simulator, benchmarks), and ``aras openapi`` to regenerate the checked-in spec."
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -90,9 +91,17 @@ def serving_in_thread(app: FastAPI, host: str = "127.0.0.1", port: int = 0, time
 
 
 def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as sock:
-        sock.bind((host, 0))
-        return sock.getsockname()[1]
+    (port,) = free_ports(1, host)
+    return port
+
+
+def free_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct ports free now (all held open while they are picked, so none is picked twice)."""
+    with contextlib.ExitStack() as stack:
+        sockets = [stack.enter_context(socket.socket()) for _ in range(count)]
+        for sock in sockets:
+            sock.bind((host, 0))
+        return [sock.getsockname()[1] for sock in sockets]
 
 
 STARTUP_TIMEOUT_S = 120.0
@@ -115,24 +124,41 @@ def serving_in_process(url: str | None = None, env: Mapping[str, str] | None = N
     if url is not None:
         yield Served(url.rstrip("/"), None)
         return
-    port = free_port()
-    environment = {**os.environ, "ARAS_LOG_LEVEL": "warning", **(env or {}), "ARAS_PORT": str(port)}
+    with serving_replicas(1, env, nice) as (served,):
+        yield served
+
+
+@contextmanager
+def serving_replicas(count: int, env: Mapping[str, str] | None = None, nice: int = 0) -> Iterator[list[Served]]:
+    """``count`` processes of ``aras serve``, as ``serving_in_process`` starts one, each on its own port: replicas
+    that share no interpreter lock. They start side by side; yields once every one is ready."""
+    environment = {**os.environ, "ARAS_LOG_LEVEL": "warning", **(env or {})}
     lower = (lambda: os.nice(nice)) if nice else None
-    process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=environment, preexec_fn=lower)
-    base = f"http://127.0.0.1:{port}"
+    started: list[tuple[subprocess.Popen[bytes], str]] = []
     try:
+        for port in free_ports(count):
+            command = [sys.executable, "-m", "service.cli", "serve"]
+            process = subprocess.Popen(command, env={**environment, "ARAS_PORT": str(port)}, preexec_fn=lower)
+            started.append((process, f"http://127.0.0.1:{port}"))
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        with httpx.Client(base_url=base) as client:
-            while True:
-                try:
-                    if client.get("/readyz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if process.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("aras serve did not become ready")
-                time.sleep(0.1)
-        yield Served(base, process.pid)
+        for process, base in started:
+            _await_ready(process, base, deadline)
+        yield [Served(base, process.pid) for process, base in started]
     finally:
-        process.terminate()
-        process.wait(timeout=30)
+        for process, _ in started:
+            process.terminate()
+        for process, _ in started:
+            process.wait(timeout=30)
+
+
+def _await_ready(process: subprocess.Popen[bytes], base: str, deadline: float) -> None:
+    with httpx.Client(base_url=base) as client:
+        while True:
+            try:
+                if client.get("/readyz").status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("aras serve did not become ready")
+            time.sleep(0.1)

@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 
 from clients.sim.loop import METHODS, LoopSettings, Method
-from clients.sim.run import run_sim, service_url
+from clients.sim.run import run_sim, service_url, service_urls
 from clients.sim.scenario import Scenario, load_scenario
 from clients.sim.triptych import write_triptychs
 
@@ -33,17 +33,21 @@ def run_eval(
     scenarios: Sequence[str | Path] = PAPER_SCENARIOS,
     methods: Sequence[Method] = METHODS,
     trials: int | None = None,
-    url: str | None = None,
+    urls: Sequence[str] = (),
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
     jobs: int = 1,
+    replicas: int = 1,
 ) -> dict[str, object]:
-    """Every (scenario, method) pair against one service (started here unless ``url``), ``jobs`` trials at once."""
+    """Every (scenario, method) pair against the services at ``urls`` (``replicas`` started here if none),
+    ``jobs`` trials at once."""
     entries = []
-    with service_url(url) as base:
+    with service_urls(urls, replicas) as bases:
         for path in scenarios:
             for method in methods:
-                entries.append(run_sim(path, method, trials, url=base, settings=settings, progress=progress, jobs=jobs))
+                entries.append(
+                    run_sim(path, method, trials, urls=bases, settings=settings, progress=progress, jobs=jobs)
+                )
     return {"entries": entries, "paper_table_i": PAPER_TABLE_I}
 
 
@@ -127,15 +131,17 @@ def evaluate_and_write(
     scenarios: Sequence[str | Path] = PAPER_SCENARIOS,
     methods: Sequence[Method] = METHODS,
     trials: int | None = None,
-    url: str | None = None,
+    urls: Sequence[str] = (),
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
     jobs: int = 1,
+    replicas: int = 1,
 ) -> tuple[dict[str, object], list[Path]]:
-    """``run_eval``, then the results JSON, trajectory figures and triptychs, all against one service."""
-    with service_url(url) as base:
-        report = run_eval(scenarios, methods, trials, base, settings, progress, jobs)
-        written = write_results(report, out_dir) + write_triptych_figures(report, out_dir, base)
+    """``run_eval``, then the results JSON, trajectory figures and triptychs, all against the same services (the
+    triptychs' maps from the first)."""
+    with service_urls(urls, replicas) as bases:
+        report = run_eval(scenarios, methods, trials, bases, settings, progress, jobs)
+        written = write_results(report, out_dir) + write_triptych_figures(report, out_dir, bases[0])
     return report, written
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import queue
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -21,13 +22,23 @@ from clients.sim.scenario import Scenario, load_scenario
 
 @contextlib.contextmanager
 def service_url(url: str | None) -> Iterator[str]:
-    """The given service, or ``aras serve`` on the embedded defaults started in its own process for the run's
-    duration: a bike's computer and the server are apart, and the simulator's rendering then shares no interpreter
-    lock with the service."""
-    from service.server import serving_in_process  # the app's modules load only when a service is started
+    """The given service, or one started as ``service_urls`` starts them."""
+    with service_urls([url] if url else []) as (base, *_):
+        yield base
 
-    with serving_in_process(url) as service:
-        yield service.url
+
+@contextlib.contextmanager
+def service_urls(urls: Sequence[str], replicas: int = 1) -> Iterator[list[str]]:
+    """The given services, or ``replicas`` processes of ``aras serve`` on the embedded defaults started for the
+    run's duration: a bike's computer and the server are apart, and the simulator's rendering then shares no
+    interpreter lock with the service (nor do replicas with each other)."""
+    if urls:
+        yield [url.rstrip("/") for url in urls]
+        return
+    from service.server import serving_replicas  # the app's modules load only when a service is started
+
+    with serving_replicas(replicas) as served:
+        yield [service.url for service in served]
 
 
 def run_sim(
@@ -35,38 +46,72 @@ def run_sim(
     method: Method,
     trials: int | None = None,
     seed: int | None = None,
-    url: str | None = None,
+    urls: Sequence[str] = (),
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
     publish: bool = False,
     jobs: int = 1,
+    replicas: int = 1,
 ) -> dict[str, object]:
-    """``publish``: post every step to the service's dashboard feed (clients/sim/publish.py); ``jobs``: trials
-    driven at once (each trial's control rate then shares the machine with the others)."""
+    """``urls``: the services to drive (``replicas`` are started here if none); ``publish``: post every step to
+    the service's dashboard feed (clients/sim/publish.py); ``jobs``: trials driven at once (each trial's control
+    rate then shares the machine with the others)."""
     scenario = load_scenario(scenario_path)
     if seed is not None:
         scenario = scenario.model_copy(update={"seed": seed})
     count = trials if trials is not None else scenario.trials
-    with service_url(url) as base, httpx.Client(base_url=base, timeout=60.0) as client:
-        loop = ClosedLoop(client, settings, on_step=FeedPublisher(client) if publish else None)
-        label = f"{scenario.name} {method}" if progress else None
-        outcomes = run_trials(lambda index: loop.run(scenario, index, method), count, jobs, label)
+    label = f"{scenario.name} {method}" if progress else None
+    with service_urls(urls, replicas) as bases:
+        outcomes = drive_trials(bases, scenario, method, count, jobs, settings, publish, label)
     return sim_report(scenario, scenario_path, method, outcomes)
+
+
+def drive_trials(
+    bases: Sequence[str],
+    scenario: Scenario,
+    method: Method,
+    count: int,
+    jobs: int = 1,
+    settings: LoopSettings = LoopSettings(),
+    publish: bool = False,
+    progress_label: str | None = None,
+) -> list[TrialOutcome]:
+    """Trials ``0 … count-1`` of ``scenario``, ``jobs`` at a time, against the services at ``bases``: each job slot
+    keeps to one of them (slot k to ``bases[k % len(bases)]``), so a trial's risk map ids are always asked of the
+    replica that made them, and replicas as many as the slots share the load evenly."""
+    with contextlib.ExitStack() as stack:
+        clients = [stack.enter_context(httpx.Client(base_url=base, timeout=60.0)) for base in bases]
+        loops = [ClosedLoop(client, settings, on_step=FeedPublisher(client) if publish else None) for client in clients]
+        return run_trials(
+            lambda index, slot: loops[slot % len(loops)].run(scenario, index, method), count, jobs, progress_label
+        )
 
 
 Outcome = TypeVar("Outcome")
 
 
 def run_trials(
-    drive: Callable[[int], Outcome], count: int, jobs: int = 1, progress_label: str | None = None
+    drive: Callable[[int, int], Outcome], count: int, jobs: int = 1, progress_label: str | None = None
 ) -> list[Outcome]:
-    """Trials ``0 … count-1`` by ``drive``, ``jobs`` at a time (the service batches their plans), in index order;
-    ``progress_label`` prints a progress line to stderr as trials finish."""
+    """Trials ``0 … count-1`` by ``drive(index, slot)``, ``jobs`` at a time, in index order: ``slot`` (0 … jobs-1)
+    is the job slot driving the trial, never two running trials' at once. ``progress_label`` prints a progress line
+    to stderr as trials finish."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    free_slots: queue.SimpleQueue[int] = queue.SimpleQueue()
+    for slot in range(jobs):
+        free_slots.put(slot)
+
+    def in_a_slot(index: int) -> Outcome:
+        slot = free_slots.get()  # one is free: no more trials run than there are slots
+        try:
+            return drive(index, slot)
+        finally:
+            free_slots.put(slot)
+
     outcomes: dict[int, Outcome] = {}
     with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sim-trial") as pool:
-        running = {pool.submit(drive, index): index for index in range(count)}
+        running = {pool.submit(in_a_slot, index): index for index in range(count)}
         for done in as_completed(running):
             outcomes[running[done]] = done.result()
             if progress_label is not None:

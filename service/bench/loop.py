@@ -13,15 +13,13 @@ import resource
 import time
 from pathlib import Path
 
-import httpx
-
 from clients.sim.evaluate import PAPER_SCENARIOS
-from clients.sim.loop import ClosedLoop, LoopSettings, Method
+from clients.sim.loop import LoopSettings, Method
 from clients.sim.metrics import aggregate
-from clients.sim.run import run_trials
+from clients.sim.run import drive_trials
 from clients.sim.scenario import load_scenario
 from service.bench.served import process_cpu_s
-from service.server import serving_in_process
+from service.server import serving_replicas
 
 DEFAULT_SCENARIO = PAPER_SCENARIOS[2]
 """Paper scenario 3: a large pothole in the lane with a cone before it."""
@@ -38,22 +36,28 @@ def run_loop_benchmark(
     trials: int = 4,
     jobs: int = 2,
     settings: LoopSettings = LoopSettings(),
+    replicas: int = 1,
 ) -> dict[str, object]:
-    """CPU per closed-loop step of ``trials`` trials, ``jobs`` at a time, against a service started here."""
+    """CPU per closed-loop step of ``trials`` trials, ``jobs`` at a time, against ``replicas`` services started
+    here (their CPU summed)."""
     scenario = load_scenario(scenario_path)
-    with serving_in_process() as served, httpx.Client(base_url=served.url, timeout=60.0) as client:
-        assert served.pid is not None  # started here
-        loop = ClosedLoop(client, settings)
-        service_before, client_before, started = process_cpu_s(served.pid), _own_cpu_s(), time.perf_counter()
-        outcomes = run_trials(lambda index: loop.run(scenario, index, method), trials, jobs)
+    with serving_replicas(replicas) as served:
+        pids = [service.pid for service in served if service.pid is not None]
+
+        def service_cpu_s() -> float:
+            return sum(process_cpu_s(pid) for pid in pids)
+
+        service_before, client_before, started = service_cpu_s(), _own_cpu_s(), time.perf_counter()
+        outcomes = drive_trials([service.url for service in served], scenario, method, trials, jobs, settings)
         wall = time.perf_counter() - started
-        service, own = process_cpu_s(served.pid) - service_before, _own_cpu_s() - client_before
+        service, own = service_cpu_s() - service_before, _own_cpu_s() - client_before
     steps = sum(outcome.record.steps for outcome in outcomes)
     return {
         "scenario": scenario.name,
         "method": method,
         "trials": trials,
         "jobs": jobs,
+        "replicas": replicas,
         "riskmap_every": settings.riskmap_every,
         "steps": steps,
         "wall_s": round(wall, 2),

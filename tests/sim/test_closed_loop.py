@@ -117,15 +117,47 @@ def test_trials_run_jobs_at_a_time_come_back_in_index_order():
     from clients.sim.run import run_trials
 
     started = threading.Barrier(3, timeout=10)  # three trials must be in flight at once, or this times out
+    lock = threading.Lock()
+    busy_slots: set[int] = set()
+    slots_seen: list[int] = []
 
-    def drive(index: int):
+    def drive(index: int, slot: int):
+        with lock:
+            assert slot not in busy_slots, "two running trials were given one slot"
+            busy_slots.add(slot)
+            slots_seen.append(slot)
         if index < 3:
             started.wait()
+        with lock:
+            busy_slots.remove(slot)
         return index * 10
 
     assert run_trials(drive, 7, jobs=3) == [0, 10, 20, 30, 40, 50, 60]
+    assert sorted(set(slots_seen)) == [0, 1, 2]
     with pytest.raises(ValueError, match="jobs"):
         run_trials(drive, 1, jobs=0)
+
+
+def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
+    """Two replicas started for the run, two jobs: every replica plans the trials of its slot on the maps it made
+    (a risk map id is unknown to the other replica), and both are used."""
+    import httpx
+
+    from clients.sim.run import drive_trials, service_urls
+    from clients.sim.scenario import load_scenario
+    from service.bench.served import metric_value
+
+    with service_urls([], replicas=2) as bases:
+        assert len(set(bases)) == 2
+        outcomes = drive_trials(
+            bases, load_scenario(short_scenario), "full", 4, jobs=2, settings=LoopSettings(max_time_s=8.0)
+        )
+        plans = []
+        for base in bases:
+            with httpx.Client(base_url=base) as client:
+                plans.append(metric_value(client, "aras_requests_total", route="/plan", method="POST", status="200"))
+    assert all(outcome.metrics.goal_reached for outcome in outcomes)
+    assert all(count > 0 for count in plans), plans
 
 
 @pytest.mark.parametrize("pipeline", [True, False])
