@@ -57,6 +57,9 @@ _CONE_MIN_SATURATION = 130
 _CONE_MIN_VALUE = 110
 _MIN_AREA_RATIO = 0.0005
 _WORK_WIDTH = 640
+_FEW_REGIONS = 8
+"""Up to this many regions, each one's area is counted on its own mask (which is made anyway) rather than by a
+histogram of the labels, which costs as much as about ten masks."""
 
 
 @dataclass(frozen=True)
@@ -188,10 +191,12 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
     sigma = window / 2
     coarse = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), sigma)
     # Sobel's 3x3 kernel is 8x the derivative; a step of _CONTRAST levels peaks at _CONTRAST / (σ√(2π)).
-    gradient = np.hypot(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1)) / 8.0
-    busy &= gradient <= _CONTRAST / (sigma * math.sqrt(2 * math.pi))
+    gradient = cv2.magnitude(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1))
+    busy &= gradient <= 8.0 * _CONTRAST / (sigma * math.sqrt(2 * math.pi))
     stones = busy & ~_along_lines(fine, _odd(window // 2))
-    density, stony = (cv2.blur(mask.astype(np.float32), (window, window)) for mask in (busy, stones))
+    # Counted in whole numbers (a window holds at most 255 x 255 pixels), then made fractions.
+    counts = (cv2.boxFilter(mask.view(np.uint8), cv2.CV_32F, (window, window), normalize=False) for mask in (busy, stones))
+    density, stony = (count * (1.0 / window**2) for count in counts)
     return density, stony
 
 
@@ -200,7 +205,8 @@ def _along_lines(image: np.ndarray, window: int) -> np.ndarray:
     _LINE_COHERENCE, found by comparing (λ1 − λ2)² with c · (λ1 + λ2)² rather than dividing (flat windows, where
     both are 0, are not lines)."""
     dx, dy = (cv2.Sobel(image, cv2.CV_32F, *order) for order in ((1, 0), (0, 1)))
-    jxx, jyy, jxy = (cv2.blur(product, (window, window)) for product in (dx * dx, dy * dy, dx * dy))
+    tensor = cv2.blur(cv2.merge((dx * dx, dy * dy, dx * dy)), (window, window))  # one pass over the three sums
+    jxx, jyy, jxy = cv2.split(tensor)
     trace = jxx + jyy
     spread = jxx - jyy
     return spread * spread + 4.0 * jxy * jxy > _LINE_COHERENCE * trace * trace
@@ -217,13 +223,17 @@ def _regions(candidates: np.ndarray, scale: _Scale, drop_top: bool) -> list[np.n
     """Connected regions of the cleaned candidate mask that are large enough (and, if asked, clear of row 0)."""
     cleaned = cv2.morphologyEx(candidates.astype(np.uint8), cv2.MORPH_OPEN, scale.kernel)
     cleaned = cv2.morphologyEx(cleaned, cv2.MORPH_CLOSE, scale.kernel)
-    # Areas counted from the labels: OpenCV's per-component statistics cost ten times the labelling itself.
-    count, labels = cv2.connectedComponents(cleaned, connectivity=8)
-    if count < 2:
+    if cv2.countNonZero(cleaned) < scale.min_area:  # no region can be large enough
         return []
-    areas = np.bincount(labels.ravel(), minlength=count)
+    count, labels = cv2.connectedComponents(cleaned, connectivity=8)
     topmost = set(np.unique(labels[0]).tolist()) if drop_top else set()
-    return [labels == index for index in range(1, count) if areas[index] >= scale.min_area and index not in topmost]
+    kept = [index for index in range(1, count) if index not in topmost]
+    if len(kept) > _FEW_REGIONS:
+        # Areas counted from the labels at once: OpenCV's per-component statistics cost more than labelling.
+        areas = np.bincount(labels.ravel(), minlength=count)
+        return [labels == index for index in kept if areas[index] >= scale.min_area]
+    regions = (labels == index for index in kept)
+    return [region for region in regions if cv2.countNonZero(region.view(np.uint8)) >= scale.min_area]
 
 
 def chroma_squared(lab: np.ndarray) -> np.ndarray:
