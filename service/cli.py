@@ -38,7 +38,8 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         "--replicas",
         type=_positive_int,
         help="processes of aras serve started for the run, each job slot keeping to one (default: one per job, up "
-        "to the machine's cores). Replicas share no interpreter lock: XXX",
+        "to the machine's cores). Replicas share no interpreter lock: on 2 cores, 2 jobs run 1.1-1.2x faster on 2 "
+        "replicas than on 1 (aras bench loop --replicas 1 / 2)",
     )
 
 

@@ -195,7 +195,9 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
     busy &= gradient <= 8.0 * _CONTRAST / (sigma * math.sqrt(2 * math.pi))
     stones = busy & ~_along_lines(fine, _odd(window // 2))
     # Counted in whole numbers (a window holds at most 255 x 255 pixels), then made fractions.
-    counts = (cv2.boxFilter(mask.view(np.uint8), cv2.CV_32F, (window, window), normalize=False) for mask in (busy, stones))
+    counts = (
+        cv2.boxFilter(mask.view(np.uint8), cv2.CV_32F, (window, window), normalize=False) for mask in (busy, stones)
+    )
     density, stony = (count * (1.0 / window**2) for count in counts)
     return density, stony
 
