@@ -44,6 +44,8 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
 
 
 def _replicas(args: argparse.Namespace) -> int:
+    if args.replicas is not None and getattr(args, "url", None):
+        raise SystemExit("aras: --replicas starts services for the run; it cannot be given with --url")
     return args.replicas or min(args.jobs, os.cpu_count() or 1)
 
 

@@ -1,6 +1,8 @@
 import json
 import os
 
+import pytest
+
 from service.cli import main
 
 
@@ -45,5 +47,14 @@ def test_bench_loop_prints_the_cpu_of_each_side_per_step(capsys):
     assert main(["bench", "loop", "--trials", "1", "--jobs", "1", "--riskmap-every", "4"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["trials"] == 1 and report["riskmap_every"] == 4 and report["steps"] > 100
+    assert report["replicas"] == 1  # one per job by default
     assert report["service_cpu_ms_per_step"] > 0 and report["client_cpu_ms_per_step"] > 0
     assert 0 < report["cores_busy"] <= (os.cpu_count() or 1)
+
+
+def test_replicas_are_refused_beside_a_given_service():
+    scenario = "clients/sim/scenarios/paper-1-small-pothole-in-lane.json"
+    given = ["--url", "http://127.0.0.1:9", "--replicas", "2"]
+    for command in (["sim", "--scenario", scenario, *given], ["eval", *given]):
+        with pytest.raises(SystemExit, match=r"--replicas .* cannot be given with --url"):
+            main(command)
