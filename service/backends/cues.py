@@ -207,8 +207,7 @@ def _along_lines(image: np.ndarray, window: int) -> np.ndarray:
     _LINE_COHERENCE, found by comparing (λ1 − λ2)² with c · (λ1 + λ2)² rather than dividing (flat windows, where
     both are 0, are not lines)."""
     dx, dy = (cv2.Sobel(image, cv2.CV_32F, *order) for order in ((1, 0), (0, 1)))
-    tensor = cv2.blur(cv2.merge((dx * dx, dy * dy, dx * dy)), (window, window))  # one pass over the three sums
-    jxx, jyy, jxy = cv2.split(tensor)
+    jxx, jyy, jxy = (cv2.blur(product, (window, window)) for product in (dx * dx, dy * dy, dx * dy))
     trace = jxx + jyy
     spread = jxx - jyy
     return spread * spread + 4.0 * jxy * jxy > _LINE_COHERENCE * trace * trace
