@@ -32,7 +32,7 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         type=_positive_int,
         default=default_jobs,
         help=f"trials driven at once against the service (default: {default_jobs}). Each trial's control rate then "
-        "shares the machine; on 2 cores, 2 jobs finish 1.1-1.2x sooner (aras bench loop --jobs 1 / 2)",
+        "shares the machine; on 2 cores, 2 jobs (on 2 replicas) finish 1.2x sooner (aras bench loop --jobs 1 / 2)",
     )
     parser.add_argument(
         "--replicas",
