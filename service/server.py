@@ -111,8 +111,8 @@ STARTUP_TIMEOUT_S = 120.0
 class Served:
     url: str
     pid: int | None
-    """The server's process id when ``serving_in_process`` started it (its memory can then be read), else
-    None."""
+    """The server's process id when ``serving_in_process`` or ``serving_replicas`` started it (its memory can then
+    be read), else None."""
 
 
 @contextmanager

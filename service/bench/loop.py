@@ -1,10 +1,11 @@
 """``aras bench loop``: the CPU a closed-loop step costs over HTTP, the service's and the simulator's apart.
 
-``aras serve`` starts in its own process and trials of one scenario are driven against it from this one, ``jobs``
-at a time, as ``aras eval`` drives them. The service's CPU is read from /proc before and after (Linux), this
-process's from ``getrusage`` once its modules are loaded, so what is counted is the loop itself. Per step: the
-milliseconds of CPU of each side, how many of the machine's cores the two kept busy, and steps per second. This
-is what bounds ``aras eval``'s time: its trials cannot finish sooner than their CPU over the cores.
+``aras serve`` starts in processes of its own (``replicas`` of them) and trials of one scenario are driven against
+them from this one, ``jobs`` at a time, each job slot keeping to one replica, as ``aras eval`` drives them. The
+services' CPU is read from /proc before and after (Linux), this process's from ``getrusage`` once its modules are
+loaded, so what is counted is the loop itself. Per step: the milliseconds of CPU of each side, how many of the
+machine's cores the two kept busy, and steps per second. This is what bounds ``aras eval``'s time: its trials
+cannot finish sooner than their CPU over the cores.
 """
 
 from __future__ import annotations
