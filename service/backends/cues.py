@@ -194,7 +194,7 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
     gradient = cv2.magnitude(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1))
     busy &= gradient <= 8.0 * _CONTRAST / (sigma * math.sqrt(2 * math.pi))
     stones = busy & ~_along_lines(fine, _odd(window // 2))
-    # Counted in whole numbers (a window holds at most 255 x 255 pixels), then made fractions.
+    # Counted as whole numbers (exact in float32) from the masks' bytes, then made fractions: no float masks.
     counts = (
         cv2.boxFilter(mask.view(np.uint8), cv2.CV_32F, (window, window), normalize=False) for mask in (busy, stones)
     )
