@@ -38,9 +38,15 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         "--replicas",
         type=_positive_int,
         help="processes of aras serve started for the run, each job slot keeping to one (default: one per job, up "
-        "to the machine's cores). Replicas share no interpreter lock: on 2 cores, 2 jobs run 1.1-1.2x faster on 2 "
-        "replicas than on 1 (aras bench loop --replicas 1 / 2)",
+        "to the machine's cores; each loads the configured models, so give 1 to share one GPU's). Replicas share "
+        "no interpreter lock: on 2 cores, 2 jobs run 1.1-1.2x faster on 2 replicas than on 1 (aras bench loop "
+        "--replicas 1 / 2)",
     )
+
+
+_EVAL_JOBS = min(os.cpu_count() or 1, 4)
+"""An evaluation is judged by its total time, not by one trial's control rate: a job per core, each on its own
+replica, at most four (every replica loads the configured models)."""
 
 
 def _replicas(args: argparse.Namespace) -> int:
@@ -98,7 +104,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     evaluation.add_argument("--out", default="eval-output", help="folder for results.json and the figures")
     evaluation.add_argument("--json", action="store_true", help="print one JSON object")
-    _loop_arguments(evaluation)
+    _loop_arguments(evaluation, default_jobs=_EVAL_JOBS)
     perception = commands.add_parser("perception", help="segmenter IoU and reasoner recall on rendered ground truth")
     perception.add_argument("--trials", type=int, default=5, help="per scenario, at most its own count (default: 5)")
     perception.add_argument("--scenarios", nargs="+", help="scenario JSON files; default: clients/sim/scenarios/")

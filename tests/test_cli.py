@@ -58,3 +58,10 @@ def test_replicas_are_refused_beside_a_given_service():
     for command in (["sim", "--scenario", scenario, *given], ["eval", *given]):
         with pytest.raises(SystemExit, match=r"--replicas .* cannot be given with --url"):
             main(command)
+
+
+def test_eval_drives_a_job_per_core_by_default_but_sim_one_trial_at_a_time():
+    from service.cli import _parser
+
+    assert _parser().parse_args(["eval"]).jobs == min(os.cpu_count() or 1, 4)
+    assert _parser().parse_args(["sim", "--scenario", "any.json"]).jobs == 1
