@@ -8,6 +8,7 @@ import re
 import struct
 import uuid
 import zlib
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -88,15 +89,27 @@ def deserialize(blob: bytes) -> StoredRiskMap:
 
 
 class RiskMapStore:
+    """Risk map records under unguessable ids, in ``store``. The last few records put or fetched are also kept
+    decoded, so that a client's /plan on the map it just made costs no decoding; they are answered only while
+    the store still holds the same bytes, so expiry and eviction are the store's alone."""
+
+    _RECENT = 8
+    """Decoded records kept (about 1 MB each, a frame-sized float32 cost): the maps the bikes planning on this
+    replica use now."""
+
     def __init__(self, store: Store, ttl_s: float, metrics: Metrics | None = None) -> None:
         self._store = store
         self._ttl_s = ttl_s
         self._hits, self._misses = cache_counters(metrics, "riskmap")
+        self._recent: OrderedDict[str, tuple[bytes, StoredRiskMap]] = OrderedDict()
+        """id → (the stored bytes, the record they decode to), least recently used first"""
 
     async def put(self, record: StoredRiskMap) -> str:
         """Store record for ttl_s and return its new id (32 lowercase hex digits, unguessable)."""
         riskmap_id = uuid.uuid4().hex
-        await self._store.set("riskmap:" + riskmap_id, serialize(record), self._ttl_s)
+        blob = serialize(record)
+        await self._store.set("riskmap:" + riskmap_id, blob, self._ttl_s)
+        self._remember(riskmap_id, blob, record)
         return riskmap_id
 
     async def get(self, riskmap_id: str) -> StoredRiskMap | None:
@@ -109,4 +122,17 @@ class RiskMapStore:
             self._misses.inc()
             return None
         self._hits.inc()
-        return deserialize(blob)
+        recent = self._recent.get(riskmap_id)
+        # The same object from an in-process store; equal bytes from Redis (a compare costs far less than a decode).
+        if recent is not None and (recent[0] is blob or recent[0] == blob):
+            self._recent.move_to_end(riskmap_id)
+            return recent[1]
+        record = deserialize(blob)
+        self._remember(riskmap_id, blob, record)
+        return record
+
+    def _remember(self, riskmap_id: str, blob: bytes, record: StoredRiskMap) -> None:
+        self._recent[riskmap_id] = (blob, record)
+        self._recent.move_to_end(riskmap_id)
+        while len(self._recent) > self._RECENT:
+            self._recent.popitem(last=False)

@@ -578,6 +578,37 @@ def test_riskmaps_expire() -> None:
     run(scenario)
 
 
+def test_a_riskmap_just_put_or_fetched_is_not_decoded_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    """/plan asks for the map a client has just made: the decoded record is kept, while the store holds it."""
+    import service.cache.riskmaps as riskmaps_module
+
+    decoded: list[bytes] = []
+    decode = riskmaps_module.deserialize
+    monkeypatch.setattr(riskmaps_module, "deserialize", lambda blob: decoded.append(blob) or decode(blob))
+
+    async def scenario() -> None:
+        clock = FakeClock()
+        store = MemoryStore(clock=clock)
+        record = sample_riskmap()
+        riskmaps = RiskMapStore(store, ttl_s=30.0)
+        riskmap_id = await riskmaps.put(record)
+        assert await riskmaps.get(riskmap_id) is record and await riskmaps.get(riskmap_id) is record
+        assert decoded == []
+        # Another replica sharing the store decodes it once, then keeps it too.
+        other = RiskMapStore(store, ttl_s=30.0)
+        first = await other.get(riskmap_id)
+        assert first is not None and await other.get(riskmap_id) is first and len(decoded) == 1
+        # More maps made since push it out; it is decoded again while the store still has it.
+        for _ in range(RiskMapStore._RECENT):
+            await riskmaps.put(record)
+        again = await riskmaps.get(riskmap_id)
+        assert again is not None and again is not record and len(decoded) == 2
+        clock.now = 30.0
+        assert await riskmaps.get(riskmap_id) is None  # kept decoded or not, it expires with the store's copy
+
+    run(scenario)
+
+
 def test_riskmap_rejects_a_cost_that_is_not_a_2d_map() -> None:
     record = sample_riskmap()
     flat = StoredRiskMap(cost=record.cost.ravel(), max_cost=5.0, frame_image=b"", meta={})
