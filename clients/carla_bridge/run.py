@@ -12,8 +12,6 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-import httpx
-
 from clients.carla_bridge.environment import CarlaEnvironment, Stage
 from clients.carla_bridge.props import PropChoice
 from clients.carla_bridge.world import CarlaStage, CarlaUnavailableError, parse_spawn_point
@@ -34,22 +32,25 @@ def run_carla(
     method: Method,
     trials: int,
     stage: Stage,
-    client: httpx.Client,
+    base_url: str,
     props: PropChoice,
     settings: LoopSettings = LoopSettings(),
     progress: bool = False,
 ) -> dict[str, object]:
-    """``trials`` trials on an entered ``stage`` through the service behind ``client``; ``aras sim``'s report."""
-    loop = ClosedLoop(client, settings)
+    """``trials`` trials on an entered ``stage`` through the service at ``base_url``; ``aras sim``'s report."""
     outcomes = []
-    for index in range(trials):
-        rng = trial_rng(scenario, index)
-        with CarlaEnvironment(stage, scenario.trial(index), scenario.camera, props, rng) as environment:
-            outcomes.append(loop.drive(environment, method, Rider(rng=rng), f"carla-{scenario.name}-{index}"))
-        if progress:
-            print(
-                f"\r{scenario.name} {method} in CARLA: trial {index + 1}/{trials}", end="", file=sys.stderr, flush=True
-            )
+    with ClosedLoop(base_url, settings) as loop:
+        for index in range(trials):
+            rng = trial_rng(scenario, index)
+            with CarlaEnvironment(stage, scenario.trial(index), scenario.camera, props, rng) as environment:
+                outcomes.append(loop.drive(environment, method, Rider(rng=rng), f"carla-{scenario.name}-{index}"))
+            if progress:
+                print(
+                    f"\r{scenario.name} {method} in CARLA: trial {index + 1}/{trials}",
+                    end="",
+                    file=sys.stderr,
+                    flush=True,
+                )
     if progress:
         print(file=sys.stderr)
     carla = {"anchor": asdict(stage.anchor), "unshown_hazards": props.unshown(_hazard_kinds(scenario))}
@@ -71,10 +72,10 @@ def carla_command(args: argparse.Namespace) -> int:
             stage.require(props.blueprints(_hazard_kinds(scenario)))
             for kind in props.unshown(_hazard_kinds(scenario)):
                 print(f"aras carla: no blueprint for {kind} hazards: not shown in CARLA, still scored", file=sys.stderr)
-            with service_url(args.url) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+            with service_url(args.url) as base:
                 trials = args.trials if args.trials is not None else scenario.trials
                 report = run_carla(
-                    scenario, args.scenario, args.method, trials, stage, client, props, settings, not args.json
+                    scenario, args.scenario, args.method, trials, stage, base, props, settings, not args.json
                 )
     except CarlaUnavailableError as error:
         print(f"aras carla: {error}", file=sys.stderr)

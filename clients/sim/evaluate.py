@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 
 from clients.sim.loop import METHODS, LoopSettings, Method
-from clients.sim.run import run_sim, service_url, service_urls
+from clients.sim.run import drive_cells, service_url, service_urls, sim_report
 from clients.sim.scenario import Scenario, load_scenario
 from clients.sim.triptych import write_triptychs
 
@@ -40,14 +40,12 @@ def run_eval(
     replicas: int = 1,
 ) -> dict[str, object]:
     """Every (scenario, method) pair against the services at ``urls`` (``replicas`` started here if none),
-    ``jobs`` trials at once."""
-    entries = []
+    ``jobs`` trials at once from one queue of all the pairs' trials."""
+    pairs = [(path, load_scenario(path), method) for path in scenarios for method in methods]
+    cells = [(scenario, method, trials if trials is not None else scenario.trials) for _, scenario, method in pairs]
     with service_urls(urls, replicas) as bases:
-        for path in scenarios:
-            for method in methods:
-                entries.append(
-                    run_sim(path, method, trials, urls=bases, settings=settings, progress=progress, jobs=jobs)
-                )
+        outcomes = drive_cells(bases, cells, jobs, settings, progress_label="aras eval" if progress else None)
+    entries = [sim_report(scenario, path, method, cell) for (path, scenario, method), cell in zip(pairs, outcomes)]
     return {"entries": entries, "paper_table_i": PAPER_TABLE_I}
 
 

@@ -15,10 +15,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
-import httpx
 import numpy as np
 
 from clients.sim.bike import BikeState, TruthBike
+from clients.sim.connection import ServiceConnection, Uploads
 from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
 from clients.sim.render import CameraPose, Frame, Renderer
 from clients.sim.rider import Rider
@@ -159,8 +159,6 @@ def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str) -> 
     }
 
 
-Uploads = dict[str, tuple[str, bytes, str]]
-"""Multipart files for httpx: field name → (file name, content, media type)."""
 Observation = tuple[BikeState, CameraPose, Frame | None, Uploads | None]
 """A state, its camera, its frame (None where none is drawn) and the /riskmap uploads of it (None where no map is
 made this step)."""
@@ -206,28 +204,33 @@ def trial_rng(scenario: Scenario, trial_index: int) -> np.random.Generator:
 
 
 class ClosedLoop:
-    """Drives trials with one method against the service at ``client``'s base URL."""
+    """Drives trials with one method against the service at ``base_url``, one trial at a time. A context manager:
+    leaving it closes its connections."""
 
-    def __init__(
-        self, client: httpx.Client, settings: LoopSettings = LoopSettings(), on_step: StepHook | None = None
-    ) -> None:
+    def __init__(self, base_url: str, settings: LoopSettings = LoopSettings(), on_step: StepHook | None = None) -> None:
         """``on_step`` is called after every /plan (its time counts in the trial's wall time)."""
-        self.client = client
         self.settings = settings
         self.on_step = on_step
+        # /riskmap and /plan are asked from two threads at once (the map of this frame while the plan of this
+        # step), so each has a connection of its own.
+        self._maps = ServiceConnection(base_url)
+        self._plans = ServiceConnection(base_url)
+
+    def __enter__(self) -> ClosedLoop:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._maps.close()
+        self._plans.close()
 
     def _riskmap(
         self, uploads: Uploads, frame: Frame, state: BikeState, method: Method, scene_id: str
     ) -> dict[str, Any]:
         mode = "no-vlm" if method == "no-vlm" else "full"
-        response = self.client.post("/riskmap", files=uploads, data=riskmap_fields(frame, state, mode, scene_id))
-        response.raise_for_status()
-        return response.json()
+        return self._maps.post_form("/riskmap", riskmap_fields(frame, state, mode, scene_id), uploads)
 
     def _plan(self, body: dict[str, object]) -> dict[str, Any]:
-        response = self.client.post("/plan", json=body)
-        response.raise_for_status()
-        return response.json()
+        return self._plans.post_json("/plan", body)
 
     def run(self, scenario: Scenario, trial_index: int, method: Method, run_id: str = "sim") -> TrialOutcome:
         """Trial ``trial_index`` of ``scenario`` in the simulator (the same trial for the same seed and index)."""

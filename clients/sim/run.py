@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import queue
 import sys
@@ -76,15 +77,39 @@ def drive_trials(
     publish: bool = False,
     progress_label: str | None = None,
 ) -> list[TrialOutcome]:
-    """Trials ``0 … count-1`` of ``scenario``, ``jobs`` at a time, against the services at ``bases``: each job slot
-    keeps to one of them (slot k to ``bases[k % len(bases)]``), so a trial's risk map ids are always asked of the
-    replica that made them, and replicas as many as the slots share the load evenly."""
+    """Trials ``0 … count-1`` of ``scenario`` with ``method``, as ``drive_cells`` drives them."""
+    return drive_cells(bases, [(scenario, method, count)], jobs, settings, publish, progress_label)[0]
+
+
+Cell = tuple[Scenario, Method, int]
+"""A scenario, a method and how many of the scenario's trials to drive with it."""
+
+
+def drive_cells(
+    bases: Sequence[str],
+    cells: Sequence[Cell],
+    jobs: int = 1,
+    settings: LoopSettings = LoopSettings(),
+    publish: bool = False,
+    progress_label: str | None = None,
+) -> list[list[TrialOutcome]]:
+    """Every cell's trials, in one queue ``jobs`` at a time (so no job waits for a cell's last trial to end),
+    against the services at ``bases``; each cell's outcomes in trial order. Each job slot keeps to one service
+    (slot k to ``bases[k % len(bases)]``), so a trial's risk map ids are always asked of the replica that made
+    them, and replicas as many as the slots share the load evenly."""
+    trials = [(scenario, index, method) for scenario, method, count in cells for index in range(count)]
     with contextlib.ExitStack() as stack:
-        clients = [stack.enter_context(httpx.Client(base_url=base, timeout=60.0)) for base in bases]
-        loops = [ClosedLoop(client, settings, on_step=FeedPublisher(client) if publish else None) for client in clients]
-        return run_trials(
-            lambda index, slot: loops[slot % len(loops)].run(scenario, index, method), count, jobs, progress_label
-        )
+
+        def loop(base: str) -> ClosedLoop:
+            publisher = (
+                FeedPublisher(stack.enter_context(httpx.Client(base_url=base, timeout=60.0))) if publish else None
+            )
+            return stack.enter_context(ClosedLoop(base, settings, on_step=publisher))
+
+        loops = [loop(bases[slot % len(bases)]) for slot in range(jobs)]  # a loop's connections serve one trial
+        outcomes = run_trials(lambda number, slot: loops[slot].run(*trials[number]), len(trials), jobs, progress_label)
+    ends = itertools.accumulate(count for _, _, count in cells)
+    return [outcomes[end - count : end] for (_, _, count), end in zip(cells, ends)]
 
 
 Outcome = TypeVar("Outcome")

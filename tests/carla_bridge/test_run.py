@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 from clients.carla_bridge.frames import UePose
@@ -18,6 +17,7 @@ from clients.sim.run import print_summary
 from clients.sim.scenario import load_scenario
 from service.core.camera import extrinsics_from_mount
 from tests.carla_bridge.fakes import FakeStage
+from tests.stub_service import StubRequest, StubService
 
 SCENARIO_PATH = Path(__file__).parents[2] / "clients" / "sim" / "scenarios" / "paper-3-large-pothole-with-cone.json"
 SIM_REPORT_KEYS = {
@@ -27,19 +27,21 @@ SIM_REPORT_KEYS = {
 
 
 def test_a_short_carla_run_goes_through_the_service_and_reports_like_aras_sim(tmp_path: Path, capsys):
-    requests: list[httpx.Request] = []
+    maps = 0
 
-    def service(request: httpx.Request) -> httpx.Response:
-        requests.append(request)
-        if request.url.path == "/riskmap":
-            return httpx.Response(200, json={"riskmap_id": f"map-{len(requests)}"})
-        return httpx.Response(200, json={"a": 0.5, "delta_dot": 0.05})
+    def service(request: StubRequest) -> tuple[int, object]:
+        nonlocal maps
+        if request.path == "/riskmap":
+            maps += 1
+            return 200, {"riskmap_id": f"map-{maps}"}
+        return 200, {"a": 0.5, "delta_dot": 0.05}
 
     scenario = load_scenario(SCENARIO_PATH)
     stage = FakeStage(UePose(10.0, 20.0, 0.3, yaw=45.0))
     props = PropChoice(pothole="static.prop.mypothole")
-    with httpx.Client(transport=httpx.MockTransport(service), base_url="http://aras") as client:
-        report = run_carla(scenario, SCENARIO_PATH, "full", 2, stage, client, props, LoopSettings(max_time_s=0.5))
+    with StubService(service) as stub:
+        report = run_carla(scenario, SCENARIO_PATH, "full", 2, stage, stub.url, props, LoopSettings(max_time_s=0.5))
+    requests = stub.requests
     assert set(report) >= SIM_REPORT_KEYS and report["trials"] == 2 and report["method"] == "full"
     anchor = {"x": 10.0, "y": 20.0, "z": 0.3, "pitch": 0.0, "yaw": 45.0, "roll": 0.0}
     assert report["carla"] == {"anchor": anchor, "unshown_hazards": []}
@@ -50,14 +52,14 @@ def test_a_short_carla_run_goes_through_the_service_and_reports_like_aras_sim(tm
     ]
     # Every /plan carries the camera CARLA reported for the map's frame: the simulator's camera at that state.
     trial = scenario.trial(0)
-    plans = [json.loads(r.content) for r in requests if r.url.path == "/plan"]
-    riskmaps = [r for r in requests if r.url.path == "/riskmap"]
+    plans = [r.json() for r in requests if r.path == "/plan"]
+    riskmaps = [r for r in requests if r.path == "/riskmap"]
     assert len(plans) == len(riskmaps) == 20
     first = plans[0]
     state = first["state"]
     expected = extrinsics_from_mount(trial.mount, state["x"], state["y"], state["yaw"], state["lean"])
     np.testing.assert_allclose(first["extrinsics"], expected.matrix, atol=1e-9)
-    assert first["riskmap_id"] == "map-1" and b'name="depth"' in riskmaps[0].content
+    assert first["riskmap_id"] == "map-1" and b'name="depth"' in riskmaps[0].body
 
     print_summary(report, as_json=False)
     assert "paper-3-large-pothole-with-cone · full" in capsys.readouterr().out

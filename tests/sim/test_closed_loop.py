@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import uuid
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,8 +14,9 @@ import pytest
 from clients.sim.evaluate import run_eval, table, write_results
 from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, StepView, trial_rng
 from clients.sim.rider import Rider
-from clients.sim.run import run_sim, service_url
+from clients.sim.run import drive_cells, drive_trials, run_sim, service_url, service_urls
 from clients.sim.scenario import load_scenario
+from tests.stub_service import StubRequest, StubService
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
 
@@ -55,8 +57,7 @@ def test_advancing_the_bike_while_the_service_plans_changes_no_result(short_scen
     one the plain sequential loop drives."""
     scenario = load_scenario(short_scenario)
     paths = []
-    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
-        loop = ClosedLoop(client, LoopSettings(max_time_s=4.0))
+    with service_url(None) as base, ClosedLoop(base, LoopSettings(max_time_s=4.0)) as loop:
         for rider_type in (Rider, _PromptRider):
             rng = trial_rng(scenario, 0)
             outcome = loop.drive(SimEnvironment(scenario.trial(0), rng), "full", rider_type(rng=rng), "overlap")
@@ -75,10 +76,11 @@ def test_plain_dwa_draws_no_frames_and_rides_as_when_they_are_drawn_for_an_obser
     observe = SimEnvironment.observe
     monkeypatch.setattr(SimEnvironment, "observe", lambda self: drawn.append(1) or observe(self))
     paths, counts = [], []
-    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+    with service_url(None) as base:
         for on_step in (None, lambda view: None):
             drawn.clear()
-            outcome = ClosedLoop(client, LoopSettings(max_time_s=3.0), on_step=on_step).run(scenario, 0, "dwa")
+            with ClosedLoop(base, LoopSettings(max_time_s=3.0), on_step=on_step) as loop:
+                outcome = loop.run(scenario, 0, "dwa")
             paths.append((outcome.record.x, outcome.record.y, outcome.record.lean))
             counts.append(len(drawn))
     assert counts[0] == 0 and counts[1] == len(paths[1][0]) + 1  # every state's frame, the first one's too
@@ -138,13 +140,35 @@ def test_trials_run_jobs_at_a_time_come_back_in_index_order():
         run_trials(drive, 1, jobs=0)
 
 
+def _stub_service(request: StubRequest) -> tuple[int, object]:
+    """A service that makes no maps but answers like one: a fresh riskmap id, a steady plan."""
+    if request.path == "/riskmap":
+        return 200, {"riskmap_id": uuid.uuid4().hex}
+    return 200, {"a": 0.2, "delta_dot": 0.01}
+
+
+def test_cells_driven_from_one_queue_come_back_each_in_its_own_trials(short_scenario: Path):
+    """The eval's (scenario, method) cells share one queue of trials; each cell's outcomes must be its own
+    trials, in order, as driven one by one."""
+    first = load_scenario(short_scenario)
+    second = first.model_copy(update={"name": "short-again", "seed": first.seed + 1})
+    cells = [(first, "dwa", 2), (second, "full", 1), (first, "no-vlm", 1)]
+    settings = LoopSettings(max_time_s=0.5)
+    with StubService(_stub_service) as stub:
+        queued = drive_cells([stub.url], cells, jobs=2, settings=settings)
+        with ClosedLoop(stub.url, settings) as loop:
+            one_by_one = [
+                [loop.run(scenario, index, method) for index in range(count)] for scenario, method, count in cells
+            ]
+    assert [len(outcomes) for outcomes in queued] == [2, 1, 1]
+    paths = [[(outcome.record.x, outcome.record.y) for outcome in outcomes] for outcomes in queued]
+    assert paths == [[(outcome.record.x, outcome.record.y) for outcome in outcomes] for outcomes in one_by_one]
+    assert paths[0][0] != paths[0][1] != paths[1][0]  # the trials differ, so a mix-up would show
+
+
 def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
     """Two replicas started for the run, two jobs: every replica plans the trials of its slot on the maps it made
     (a risk map id is unknown to the other replica), and both are used."""
-    import httpx
-
-    from clients.sim.run import drive_trials, service_urls
-    from clients.sim.scenario import load_scenario
     from service.bench.served import metric_value
 
     with service_urls([], replicas=2) as bases:
@@ -166,8 +190,8 @@ def test_a_pipelined_loop_plans_on_the_previous_frames_map(short_scenario: Path,
     for its own frame's map. Sequential, every plan has its own frame's map."""
     views: list[StepView] = []
     scenario = load_scenario(short_scenario)
-    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
-        loop = ClosedLoop(client, LoopSettings(max_time_s=1.0, pipeline=pipeline), on_step=views.append)
+    settings = LoopSettings(max_time_s=1.0, pipeline=pipeline)
+    with service_url(None) as base, ClosedLoop(base, settings, on_step=views.append) as loop:
         loop.run(scenario, 0, "full")
     ids = [view.plan_request["riskmap_id"] for view in views]
     assert len(ids) == 20 and all(
@@ -193,10 +217,8 @@ class _RailBike(SimEnvironment):
 def test_a_bike_that_misses_its_goal_ends_the_trial_where_it_passes_it(short_scenario: Path):
     scenario = load_scenario(short_scenario)
     rng = trial_rng(scenario, 0)
-    with service_url(None) as base, httpx.Client(base_url=base, timeout=60.0) as client:
-        outcome = ClosedLoop(client, LoopSettings(max_time_s=8.0)).drive(
-            _RailBike(scenario.trial(0), rng), "dwa", Rider(rng=rng), "rails"
-        )
+    with service_url(None) as base, ClosedLoop(base, LoopSettings(max_time_s=8.0)) as loop:
+        outcome = loop.drive(_RailBike(scenario.trial(0), rng), "dwa", Rider(rng=rng), "rails")
     record = outcome.record
     start_x, speed = record.x[0] - record.v[0] * 0.05, record.v[0]
     assert not outcome.metrics.goal_reached and outcome.metrics.time_to_goal_s is None
