@@ -1,11 +1,10 @@
 """A keep-alive HTTP/1.1 connection to the service for the closed loop's per-step requests.
 
 The loop makes two requests a step on a machine it may share with the service, so what a request costs the
-client is CPU the service does not get. Sent through ``http.client`` they cost a third of what they cost through
-httpx: 0.41 ms for a /riskmap upload and 0.29 ms for a /plan, against 1.52 ms and 0.70 ms (client thread CPU,
-medians of 100, by the benchmark in the README's step-cost section). Multipart bodies are still built by httpx,
-so they are encoded exactly as any httpx client encodes them.
-"""
+client is CPU the service does not get. Through ``http.client`` the simulator spends 1.5 ms less CPU a step than
+through httpx (``aras bench loop``'s client_cpu_ms_per_step: 16.8 and 17.2 through httpx, 15.4 and 15.4 here, in
+alternate runs on this 2-core machine). Multipart bodies are still built by httpx, so they are encoded exactly as
+any httpx client encodes them."""
 
 from __future__ import annotations
 
@@ -48,7 +47,7 @@ class ServiceConnection:
         self._base_url = base_url
 
     def post_json(self, path: str, body: object) -> Any:
-        return self._post(path, json.dumps(body).encode(), "application/json")
+        return self._post(path, json.dumps(body, allow_nan=False).encode(), "application/json")
 
     def post_form(self, path: str, fields: Mapping[str, str], files: Uploads) -> Any:
         request = httpx.Request("POST", self._base_url + path, data=fields, files=files)

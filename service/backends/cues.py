@@ -189,11 +189,9 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
     response = np.abs(cv2.Laplacian(fine, cv2.CV_16S))  # whole numbers: the 3x3 Laplacian of whole levels
     busy = response > max(4.0 * _median_count(response), 8.0)
     sigma = window / 2
-    coarse = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), sigma)
     # Sobel's 3x3 kernel is 8x the derivative; a step of _CONTRAST levels peaks at _CONTRAST / (σ√(2π)).
-    gradient = cv2.magnitude(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1))
-    busy &= gradient <= 8.0 * _CONTRAST / (sigma * math.sqrt(2 * math.pi))
-    stones = busy & ~_along_lines(fine, _odd(window // 2))
+    busy &= _coarse_gradient(lightness, sigma) <= 8.0 * _CONTRAST / (sigma * math.sqrt(2 * math.pi))
+    stones = _off_lines(fine, busy, _odd(window // 2))
     # Counted as whole numbers (exact in float32) from the masks' bytes, then made fractions: no float masks.
     counts = (
         cv2.boxFilter(mask.view(np.uint8), cv2.CV_32F, (window, window), normalize=False) for mask in (busy, stones)
@@ -202,15 +200,30 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
     return density, stony
 
 
-def _along_lines(image: np.ndarray, window: int) -> np.ndarray:
-    """Where the gradients in a window share one direction: the structure tensor's coherence above
-    _LINE_COHERENCE, found by comparing (λ1 − λ2)² with c · (λ1 + λ2)² rather than dividing (flat windows, where
-    both are 0, are not lines)."""
+def _coarse_gradient(lightness: np.ndarray, sigma: float) -> np.ndarray:
+    """Sobel's gradient magnitude of ``lightness`` blurred by ``sigma`` (in its pixels), computed at half size:
+    blurred that much, the image holds little that a half-size grid loses, and the blur costs an eighth (on all
+    168 frames of the cues' check, every cue came out the same as at full size). The gradient is then per
+    full-size pixel: half the half-size one."""
+    height, width = lightness.shape
+    half = cv2.resize(lightness, (max(1, width // 2), max(1, height // 2)), interpolation=cv2.INTER_AREA)
+    coarse = cv2.GaussianBlur(half.astype(np.float32), (0, 0), sigma / 2)
+    gradient = cv2.magnitude(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1))
+    return cv2.resize(gradient, (width, height), interpolation=cv2.INTER_LINEAR) * 0.5
+
+
+def _off_lines(image: np.ndarray, busy: np.ndarray, window: int) -> np.ndarray:
+    """The ``busy`` pixels whose window's gradients do not share one direction: where the structure tensor's
+    coherence is at most _LINE_COHERENCE, found by comparing (λ1 − λ2)² with c · (λ1 + λ2)² rather than dividing
+    (flat windows, where both are 0, are not lines). The comparison is made at the busy pixels only, a few of all."""
     dx, dy = (cv2.Sobel(image, cv2.CV_32F, *order) for order in ((1, 0), (0, 1)))
-    jxx, jyy, jxy = (cv2.blur(product, (window, window)) for product in (dx * dx, dy * dy, dx * dy))
+    at = np.flatnonzero(busy)
+    jxx, jyy, jxy = (cv2.blur(product, (window, window)).reshape(-1)[at] for product in (dx * dx, dy * dy, dx * dy))
     trace = jxx + jyy
     spread = jxx - jyy
-    return spread * spread + 4.0 * jxy * jxy > _LINE_COHERENCE * trace * trace
+    stones = np.zeros_like(busy)
+    stones.reshape(-1)[at] = spread * spread + 4.0 * jxy * jxy <= _LINE_COHERENCE * trace * trace
+    return stones
 
 
 def _median_count(values: np.ndarray) -> float:

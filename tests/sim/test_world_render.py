@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import json
 import math
-import statistics
-import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -15,6 +14,7 @@ import torch
 from clients.sim.render import Appearance, Renderer
 from clients.sim.scenario import Scenario, ScenarioError, load_scenario
 from clients.sim.world import Hazard, Road, World
+from service.backends import cues
 from service.backends.cues import find_cues
 from service.core.camera import CameraMount, Intrinsics, project_points
 
@@ -128,17 +128,6 @@ def test_hazards_behind_the_bike_leave_the_frame_as_without_them(renderer: Rende
     assert set(np.unique(seen.instances)) == {0, 3}
 
 
-def test_render_time(renderer: Renderer) -> None:
-    trial = load_scenario(PAPER_1).trial(0)
-    rng = np.random.default_rng(0)
-    times = []
-    for _ in range(15):
-        started = time.perf_counter()
-        renderer.render(trial.world, trial.appearance, 0.0, 0.0, 0.0, 0.05, rng)
-        times.append(time.perf_counter() - started)
-    print(f"render median {1000 * statistics.median(times):.1f} ms per 640x360 frame")
-
-
 def test_scenario_round_trips_through_its_schema(tmp_path: Path) -> None:
     scenario = load_scenario(PAPER_1)
     path = tmp_path / "copy.json"
@@ -200,6 +189,33 @@ def test_find_cues_sees_the_paper_pothole_from_ten_metres() -> None:
     )
     seen = frame.instances == 1
     assert any(cue.kind == "pothole" and (cue.mask & seen).any() for cue in find_cues(frame.image))
+
+
+def _full_size_coarse_gradient(lightness: np.ndarray, sigma: float) -> np.ndarray:
+    coarse = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), sigma)
+    return cv2.magnitude(cv2.Sobel(coarse, cv2.CV_32F, 1, 0), cv2.Sobel(coarse, cv2.CV_32F, 0, 1))
+
+
+def test_the_half_size_coarse_gradient_finds_the_cues_the_full_size_one_does(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The texture rule's edge test uses a gradient blurred by half its window, computed at half size to save
+    time: on frames of every scenario, near and far from their hazards, every cue must be the one a full-size
+    gradient gives."""
+    frames = []
+    for path in SCENARIOS:
+        trial = load_scenario(path).trial(1)
+        renderer = Renderer(trial.intrinsics, trial.mount)
+        x, y, yaw = trial.start[:3]
+        for ahead in (0.0, 12.0):
+            pose = (x + ahead * math.cos(yaw), y + ahead * math.sin(yaw), yaw)
+            frame = renderer.render(trial.world, trial.appearance, *pose, rng=np.random.default_rng(1), jpeg=True)
+            frames.append(frame.image)
+    found = [find_cues(image, cone_min_pixels=12, potholes=False) + find_cues(image) for image in frames]
+    monkeypatch.setattr(cues, "_coarse_gradient", _full_size_coarse_gradient)
+    expected = [find_cues(image, cone_min_pixels=12, potholes=False) + find_cues(image) for image in frames]
+    assert sum(map(len, expected)) > 2 * len(frames)  # hazards and paint are seen, not just an empty road
+    for ours, theirs in zip(found, expected):
+        assert [cue.kind for cue in ours] == [cue.kind for cue in theirs]
+        assert all(np.array_equal(a.mask, b.mask) and a.strength == b.strength for a, b in zip(ours, theirs))
 
 
 def test_a_camera_that_sees_no_ground_renders_sky() -> None:
