@@ -202,9 +202,10 @@ def _texture_density(lightness: np.ndarray, window: int) -> tuple[np.ndarray, np
 
 def _coarse_gradient(lightness: np.ndarray, sigma: float) -> np.ndarray:
     """Sobel's gradient magnitude of ``lightness`` blurred by ``sigma`` (in its pixels), computed at half size:
-    blurred that much, the image holds little that a half-size grid loses, and the blur costs an eighth (on all
-    168 frames of the cues' check, every cue came out the same as at full size). The gradient is then per
-    full-size pixel: half the half-size one."""
+    blurred that much, the image holds little that a half-size grid loses, and the blur costs an eighth. On 168
+    simulator frames of all seven scenarios every cue came out as at full size (a test checks 14 of them); in
+    the 450 trials of ``aras eval`` 18 moved, by 1 cm of clearance at most. The gradient is then per full-size
+    pixel: half the half-size one."""
     height, width = lightness.shape
     half = cv2.resize(lightness, (max(1, width // 2), max(1, height // 2)), interpolation=cv2.INTER_AREA)
     coarse = cv2.GaussianBlur(half.astype(np.float32), (0, 0), sigma / 2)
