@@ -35,7 +35,8 @@ class ServiceError(Exception):
 
 class ServiceConnection:
     """One connection, one request at a time (give each thread that makes requests its own). A connection the
-    server closed while idle is opened again, once, for the next request."""
+    server closed while idle is opened again, once, for the next request. It goes straight to the service: unlike
+    httpx, it takes no proxy from the environment (a bike's computer talks to its service directly)."""
 
     def __init__(self, base_url: str, timeout_s: float = 60.0) -> None:
         parts = urlsplit(base_url)
