@@ -7,6 +7,7 @@ import itertools
 import json
 import queue
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
@@ -136,14 +137,29 @@ def run_trials(
 
     outcomes: dict[int, Outcome] = {}
     with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sim-trial") as pool:
+        started, width = time.monotonic(), 0
         running = {pool.submit(in_a_slot, index): index for index in range(count)}
         for done in as_completed(running):
             outcomes[running[done]] = done.result()
             if progress_label is not None:
-                print(f"\r{progress_label}: trial {len(outcomes)}/{count}", end="", file=sys.stderr, flush=True)
+                line = progress_line(progress_label, len(outcomes), count, time.monotonic() - started)
+                width = max(width, len(line))  # a shorter line still covers the one before it
+                print(f"\r{line:<{width}}", end="", file=sys.stderr, flush=True)
     if progress_label is not None:
         print(file=sys.stderr)
     return [outcomes[index] for index in range(count)]
+
+
+def progress_line(label: str, done: int, count: int, elapsed_s: float) -> str:
+    """``label``'s progress after ``done`` of ``count`` trials, with the time the rest would take at the pace so
+    far."""
+    left_s = elapsed_s / done * (count - done)
+    return f"{label}: trial {done}/{count}, {_clock(elapsed_s)} so far, about {_clock(left_s)} to go"
+
+
+def _clock(seconds: float) -> str:
+    minutes, seconds = divmod(round(seconds), 60)
+    return f"{minutes}:{seconds:02d}"
 
 
 def sim_report(

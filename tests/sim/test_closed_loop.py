@@ -14,7 +14,7 @@ import pytest
 from clients.sim.evaluate import run_eval, table, write_results
 from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, StepView, trial_rng
 from clients.sim.rider import Rider
-from clients.sim.run import drive_cells, drive_trials, run_sim, service_url, service_urls
+from clients.sim.run import drive_cells, drive_trials, progress_line, run_sim, run_trials, service_url, service_urls
 from clients.sim.scenario import load_scenario
 from tests.stub_service import StubRequest, StubService
 
@@ -116,8 +116,6 @@ def test_the_demo_prints_a_table_i_row_per_method_and_writes_its_figures(short_s
 def test_trials_run_jobs_at_a_time_come_back_in_index_order():
     import threading
 
-    from clients.sim.run import run_trials
-
     started = threading.Barrier(3, timeout=10)  # three trials must be in flight at once, or this times out
     lock = threading.Lock()
     busy_slots: set[int] = set()
@@ -138,6 +136,14 @@ def test_trials_run_jobs_at_a_time_come_back_in_index_order():
     assert sorted(set(slots_seen)) == [0, 1, 2]
     with pytest.raises(ValueError, match="jobs"):
         run_trials(drive, 1, jobs=0)
+
+
+def test_progress_says_how_long_the_rest_would_take_at_the_pace_so_far(capsys: pytest.CaptureFixture[str]):
+    assert progress_line("aras eval", 3, 12, 90.0) == "aras eval: trial 3/12, 1:30 so far, about 4:30 to go"
+    assert progress_line("x", 12, 12, 3601.0).endswith("60:01 so far, about 0:00 to go")
+    assert run_trials(lambda index, slot: index, 3, progress_label="sim") == [0, 1, 2]
+    lines = capsys.readouterr().err.split("\r")
+    assert lines[-1].startswith("sim: trial 3/3, 0:00 so far") and lines[-1].endswith("\n")
 
 
 def _stub_service(request: StubRequest) -> tuple[int, object]:
