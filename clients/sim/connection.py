@@ -45,7 +45,7 @@ class ServiceConnection:
         connection = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
         self._connection = connection(parts.hostname, parts.port, timeout=timeout_s)
         self._prefix = parts.path.rstrip("/")
-        self._base_url = base_url
+        self._base_url = base_url.rstrip("/")
 
     def post_json(self, path: str, body: object) -> Any:
         return self._post(path, json.dumps(body, allow_nan=False).encode(), "application/json")
