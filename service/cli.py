@@ -31,8 +31,9 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         "--jobs",
         type=_positive_int,
         default=default_jobs,
-        help=f"trials driven at once against the service (default: {default_jobs}). Each trial's control rate then "
-        "shares the machine; on 2 cores, 2 jobs (on 2 replicas) finish 1.2x sooner (aras bench loop --jobs 1 / 2)",
+        help=f"trials driven at once against the service, each of 2 or more job slots in a process of its own "
+        f"(default: {default_jobs}). Each trial's control rate then shares the machine; on 2 cores, 2 jobs (on 2 "
+        "replicas) finish 1.2x sooner (aras bench loop --jobs 1 / 2)",
     )
     parser.add_argument(
         "--replicas",

@@ -260,18 +260,18 @@ def _require_2d(name: str, array: np.ndarray) -> None:
         raise ValueError(f"{name} must be a non-empty 2-D array, got shape {array.shape}")
 
 
-def _rounded_uint16(values: np.ndarray) -> np.ndarray:
+def _rounded_uint16(values: np.ndarray, dtype: str = "=u2") -> np.ndarray:
     """A float64 array (consumed: worked on in place, which is most of the speed) clipped to [0, 65535] and
-    rounded to the nearest whole number."""
-    return np.rint(np.clip(values, 0.0, 65535.0, out=values), out=values).astype(np.uint16)
+    rounded to the nearest whole number, as 16-bit integers of ``dtype``'s byte order."""
+    return np.rint(np.clip(values, 0.0, 65535.0, out=values), out=values).astype(dtype)
 
 
-def _depth_millimetres(depth_m: np.ndarray) -> np.ndarray:
+def _depth_millimetres(depth_m: np.ndarray, dtype: str = "=u2") -> np.ndarray:
     """Metres to whole millimetres, clipped to [0, 65535]; NaN and <= 0 become 0 (missing)."""
     _require_2d("depth_m", depth_m)
-    millimetres = np.asarray(depth_m, dtype=np.float64) * 1000.0
-    millimetres[np.isnan(millimetres)] = 0.0  # infinities are clipped to the range's ends
-    return _rounded_uint16(millimetres)
+    millimetres = np.multiply(depth_m, 1000.0, dtype=np.float64)
+    np.fmax(millimetres, 0.0, out=millimetres)  # NaN becomes 0 (fmax takes the number); infinities are clipped
+    return _rounded_uint16(millimetres, dtype)
 
 
 def encode_depth_png(depth_m: np.ndarray) -> bytes:
@@ -282,9 +282,9 @@ def encode_depth_png(depth_m: np.ndarray) -> bytes:
 def encode_depth_pgm(depth_m: np.ndarray) -> bytes:
     """The inverse of decode_depth, as a 16-bit binary PGM: about 0.45 MB for 640x360 but nothing to compress or
     inflate, for a client next to the service."""
-    millimetres = _depth_millimetres(depth_m)
+    millimetres = _depth_millimetres(depth_m, ">u2")  # PGM's byte order
     height, width = millimetres.shape
-    return b"%s\n%d %d\n65535\n" % (_PGM_MAGIC, width, height) + millimetres.astype(">u2").tobytes()
+    return b"%s\n%d %d\n65535\n" % (_PGM_MAGIC, width, height) + millimetres.tobytes()
 
 
 def _require_max_cost(max_cost: float) -> None:

@@ -5,21 +5,14 @@ from __future__ import annotations
 import contextlib
 import itertools
 import json
-import queue
-import sys
-import time
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import TypeVar
 
-import httpx
-
-from clients.sim.loop import ClosedLoop, LoopSettings, Method, TrialOutcome
+from clients.sim.loop import LoopSettings, Method, TrialOutcome
 from clients.sim.metrics import aggregate
-from clients.sim.publish import FeedPublisher
 from clients.sim.scenario import Scenario, load_scenario
+from clients.sim.slots import job_slots
 
 
 @contextlib.contextmanager
@@ -94,72 +87,14 @@ def drive_cells(
     publish: bool = False,
     progress_label: str | None = None,
 ) -> list[list[TrialOutcome]]:
-    """Every cell's trials, in one queue ``jobs`` at a time (so no job waits for a cell's last trial to end),
-    against the services at ``bases``; each cell's outcomes in trial order. Each job slot keeps to one service
-    (slot k to ``bases[k % len(bases)]``), so a trial's risk map ids are always asked of the replica that made
-    them, and replicas as many as the slots share the load evenly."""
+    """Every cell's trials, in one queue ``jobs`` at a time (so no job waits for a cell's last trial to end), in
+    the job slots of ``clients.sim.slots`` against the services at ``bases``; each cell's outcomes in trial
+    order."""
     trials = [(scenario, index, method) for scenario, method, count in cells for index in range(count)]
-    with contextlib.ExitStack() as stack:
-
-        def loop(base: str) -> ClosedLoop:
-            publisher = (
-                FeedPublisher(stack.enter_context(httpx.Client(base_url=base, timeout=60.0))) if publish else None
-            )
-            return stack.enter_context(ClosedLoop(base, settings, on_step=publisher))
-
-        loops = [loop(bases[slot % len(bases)]) for slot in range(jobs)]  # a loop's connections serve one trial
-        outcomes = run_trials(lambda number, slot: loops[slot].run(*trials[number]), len(trials), jobs, progress_label)
+    with job_slots(bases, jobs, settings, publish) as slots:
+        outcomes = slots.drive(trials, progress_label)
     ends = itertools.accumulate(count for _, _, count in cells)
     return [outcomes[end - count : end] for (_, _, count), end in zip(cells, ends)]
-
-
-Outcome = TypeVar("Outcome")
-
-
-def run_trials(
-    drive: Callable[[int, int], Outcome], count: int, jobs: int = 1, progress_label: str | None = None
-) -> list[Outcome]:
-    """Trials ``0 … count-1`` by ``drive(index, slot)``, ``jobs`` at a time, in index order: ``slot`` (0 … jobs-1)
-    is the job slot driving the trial, never two running trials' at once. ``progress_label`` prints a progress line
-    to stderr as trials finish."""
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
-    free_slots: queue.SimpleQueue[int] = queue.SimpleQueue()
-    for slot in range(jobs):
-        free_slots.put(slot)
-
-    def in_a_slot(index: int) -> Outcome:
-        slot = free_slots.get()  # one is free: no more trials run than there are slots
-        try:
-            return drive(index, slot)
-        finally:
-            free_slots.put(slot)
-
-    outcomes: dict[int, Outcome] = {}
-    with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sim-trial") as pool:
-        started, width = time.monotonic(), 0
-        running = {pool.submit(in_a_slot, index): index for index in range(count)}
-        for done in as_completed(running):
-            outcomes[running[done]] = done.result()
-            if progress_label is not None:
-                line = progress_line(progress_label, len(outcomes), count, time.monotonic() - started)
-                width = max(width, len(line))  # a shorter line still covers the one before it
-                print(f"\r{line:<{width}}", end="", file=sys.stderr, flush=True)
-    if progress_label is not None:
-        print(file=sys.stderr)
-    return [outcomes[index] for index in range(count)]
-
-
-def progress_line(label: str, done: int, count: int, elapsed_s: float) -> str:
-    """``label``'s progress after ``done`` of ``count`` trials, with the time the rest would take at the pace so
-    far."""
-    left_s = elapsed_s / done * (count - done)
-    return f"{label}: trial {done}/{count}, {_clock(elapsed_s)} so far, about {_clock(left_s)} to go"
-
-
-def _clock(seconds: float) -> str:
-    minutes, seconds = divmod(round(seconds), 60)
-    return f"{minutes}:{seconds:02d}"
 
 
 def sim_report(

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import uuid
 from dataclasses import replace
 from pathlib import Path
@@ -14,8 +16,9 @@ import pytest
 from clients.sim.evaluate import run_eval, table, write_results
 from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, StepView, trial_rng
 from clients.sim.rider import Rider
-from clients.sim.run import drive_cells, drive_trials, progress_line, run_sim, run_trials, service_url, service_urls
+from clients.sim.run import drive_cells, drive_trials, run_sim, service_url, service_urls
 from clients.sim.scenario import load_scenario
+from clients.sim.slots import Progress, SlotDiedError, SlotProcesses, TrialFailedError, job_slots, progress_line
 from tests.stub_service import StubRequest, StubService
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
@@ -113,35 +116,13 @@ def test_the_demo_prints_a_table_i_row_per_method_and_writes_its_figures(short_s
     assert (tmp_path / "triptych-short-paper-1.png").exists()
 
 
-def test_trials_run_jobs_at_a_time_come_back_in_index_order():
-    import threading
-
-    started = threading.Barrier(3, timeout=10)  # three trials must be in flight at once, or this times out
-    lock = threading.Lock()
-    busy_slots: set[int] = set()
-    slots_seen: list[int] = []
-
-    def drive(index: int, slot: int):
-        with lock:
-            assert slot not in busy_slots, "two running trials were given one slot"
-            busy_slots.add(slot)
-            slots_seen.append(slot)
-        if index < 3:
-            started.wait()
-        with lock:
-            busy_slots.remove(slot)
-        return index * 10
-
-    assert run_trials(drive, 7, jobs=3) == [0, 10, 20, 30, 40, 50, 60]
-    assert sorted(set(slots_seen)) == [0, 1, 2]
-    with pytest.raises(ValueError, match="jobs"):
-        run_trials(drive, 1, jobs=0)
-
-
 def test_progress_says_how_long_the_rest_would_take_at_the_pace_so_far(capsys: pytest.CaptureFixture[str]):
     assert progress_line("aras eval", 3, 12, 90.0) == "aras eval: trial 3/12, 1:30 so far, about 4:30 to go"
     assert progress_line("x", 12, 12, 3601.0).endswith("60:01 so far, about 0:00 to go")
-    assert run_trials(lambda index, slot: index, 3, progress_label="sim") == [0, 1, 2]
+    progress = Progress("sim", 3)
+    for done in (1, 2, 3):
+        progress.advance(done)
+    progress.close()
     lines = capsys.readouterr().err.split("\r")
     assert lines[-1].startswith("sim: trial 3/3, 0:00 so far") and lines[-1].endswith("\n")
 
@@ -170,6 +151,37 @@ def test_cells_driven_from_one_queue_come_back_each_in_its_own_trials(short_scen
     paths = [[(outcome.record.x, outcome.record.y) for outcome in outcomes] for outcomes in queued]
     assert paths == [[(outcome.record.x, outcome.record.y) for outcome in outcomes] for outcomes in one_by_one]
     assert paths[0][0] != paths[0][1] != paths[1][0]  # the trials differ, so a mix-up would show
+
+
+def test_a_trial_failing_in_a_slot_process_fails_the_run_saying_why(short_scenario: Path):
+    def refuse_plans(request: StubRequest) -> tuple[int, object]:
+        if request.path == "/plan":
+            return 503, {"error": {"code": "worker_unavailable", "message": "no worker", "field": None}}
+        return _stub_service(request)
+
+    with StubService(refuse_plans) as stub, pytest.raises(TrialFailedError) as raised:
+        drive_cells([stub.url], [(load_scenario(short_scenario), "full", 3)], jobs=2)
+    assert "short-paper-1 trial" in str(raised.value) and "POST /plan answered 503" in str(raised.value)
+    with pytest.raises(ValueError, match="jobs"), job_slots([stub.url], jobs=0):
+        pass
+
+
+def test_a_slot_process_that_dies_fails_the_run_instead_of_hanging(short_scenario: Path):
+    """A slot killed mid-trial (as the OOM killer would) never answers; the run must say so, not wait forever."""
+    slots: list[SlotProcesses] = []
+
+    def kill_the_slots(request: StubRequest) -> tuple[int, object]:
+        for pid in slots[0].pids:
+            os.kill(pid, signal.SIGKILL)
+        return _stub_service(request)
+
+    with StubService(kill_the_slots) as stub:
+        slots.append(SlotProcesses([stub.url], 2, LoopSettings(max_time_s=0.5), publish=False))
+        try:
+            with pytest.raises(SlotDiedError, match="exit code -9"):
+                slots[0].drive([(load_scenario(short_scenario), 0, "dwa")])
+        finally:
+            slots[0].close(at_once=True)
 
 
 def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
