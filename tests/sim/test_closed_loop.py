@@ -153,6 +153,24 @@ def test_cells_driven_from_one_queue_come_back_each_in_its_own_trials(short_scen
     assert paths[0][0] != paths[0][1] != paths[1][0]  # the trials differ, so a mix-up would show
 
 
+def _stub_service_with_details(request: StubRequest) -> tuple[int, object]:
+    """``_stub_service`` with what the dashboard's feed shows of a map and a plan."""
+    status, answer = _stub_service(request)
+    if request.path == "/riskmap":
+        reason = {"model": None, "cached": False, "degraded": False, "hazards": []}
+        return status, answer | {"hazards": [], "reason": reason, "road": None}
+    return status, answer | {"trajectory": [], "feasible": True, "message": "stub"}
+
+
+def test_slot_processes_publish_every_step_to_the_feed(short_scenario: Path):
+    settings = LoopSettings(max_time_s=0.5)
+    with StubService(_stub_service_with_details) as stub:
+        (outcomes,) = drive_cells([stub.url], [(load_scenario(short_scenario), "full", 2)], 2, settings, publish=True)
+    feed = [request for request in stub.requests if request.path == "/dashboard/feed"]
+    assert len(feed) == sum(outcome.record.steps for outcome in outcomes) > 0
+    assert {post.json()["run"] for post in feed} == {"sim-short-paper-1-0", "sim-short-paper-1-1"}
+
+
 def test_a_trial_failing_in_a_slot_process_fails_the_run_saying_why(short_scenario: Path):
     def refuse_plans(request: StubRequest) -> tuple[int, object]:
         if request.path == "/plan":
