@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from clients.loadtest import ENDPOINTS
 from clients.loadtest.command import add_arguments as loadtest_arguments
+from service.runtime import tune_allocator
 
 if TYPE_CHECKING:
     from clients.sim.loop import LoopSettings
@@ -159,6 +160,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    tune_allocator()
     if args.command == "demo":
         from pathlib import Path
 

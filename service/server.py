@@ -21,7 +21,6 @@ from fastapi import FastAPI
 
 from service.app import create_app
 from service.logs import configure_logging
-from service.runtime import tune_allocator
 from service.settings import Settings
 
 
@@ -31,7 +30,6 @@ def serve(host: str | None = None, port: int | None = None) -> int:
     overrides = {key: value for key, value in (("host", host), ("port", port)) if value is not None}
     settings = Settings(**overrides)
     configure_logging(settings.log_level)
-    tune_allocator()
     # Our middleware writes the access log as JSON with the request id; uvicorn's own would repeat it.
     uvicorn.run(
         create_app(settings),

@@ -18,7 +18,6 @@ import httpx
 from service.app import create_app
 from service.core.dynamics import BikeParams
 from service.imaging import encode_depth_png, encode_jpeg
-from service.runtime import tune_allocator
 from service.server import serving_in_thread
 from service.settings import Settings
 from service.synthetic import Pothole, road_frame, road_scene
@@ -126,6 +125,5 @@ def run_demo() -> dict[str, Any]:
 
 
 def main() -> int:
-    tune_allocator()
     print(json.dumps(run_demo(), indent=2))
     return 0

@@ -24,6 +24,7 @@ import httpx
 from clients.sim.loop import ClosedLoop, LoopSettings, Method, TrialOutcome
 from clients.sim.publish import FeedPublisher
 from clients.sim.scenario import Scenario
+from service.runtime import tune_allocator
 
 Trial = tuple[Scenario, int, Method]
 """A scenario, the index of one of its trials, and the method it is driven with."""
@@ -101,6 +102,7 @@ class LocalSlot:
 def _serve_slot(base: str, settings: LoopSettings, publish: bool, tasks: Any, results: Any) -> None:
     """A slot process: drive the trials taken from ``tasks`` until it says stop (None), answering on ``results``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the slots
+    tune_allocator()  # as the CLI does: a spawned process does not run it
     with contextlib.ExitStack() as stack:
         loop = _closed_loop(stack, base, settings, publish)
         results.put(("ready", None, None))

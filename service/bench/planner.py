@@ -19,7 +19,6 @@ from service.bench.reference import reference_score
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.core.fusion import Hazard, fuse_risk_map
 from service.core.planner import BikeState, Planner, PlannerConfig, PlanRequest
-from service.runtime import tune_allocator
 
 WIDTH, HEIGHT = 640, 360
 CASES = ((21, 21), (40, 50), (100, 100))
@@ -78,7 +77,6 @@ def fusion_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, object
 
 
 def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, object]:
-    tune_allocator()
     torch_device = torch.device(device)
     synchronize = _synchronizer(torch_device)
     fusion = fusion_benchmark(device, repeats)
