@@ -356,12 +356,14 @@ class WorkerPool:
             log.warning("%s handler failed on worker %s", kind, worker.name, exc_info=True)
             values = [_caused_by(BackendError(f"the {kind} backend failed ({type(exc).__name__})"), exc) for _ in live]
         elapsed = time.perf_counter() - started
-        self._post(self._finish, worker, live, values)
         per_job_s = elapsed / len(live)
         previous = worker.cost_s.get(kind)
+        # Before the results go back: a caller that submits again as soon as it has its answer must find the kind
+        # timed, or its next job would count as free against max_backlog_s.
         worker.cost_s[kind] = (
             per_job_s if previous is None else (1 - _EWMA_WEIGHT) * previous + _EWMA_WEIGHT * per_job_s
         )
+        self._post(self._finish, worker, live, values)
         if self._metrics is not None:
             self._metrics.batch_size.labels(kind=kind).observe(len(live))
             self._metrics.inference_seconds.labels(backend=f"pool:{kind}").observe(elapsed)

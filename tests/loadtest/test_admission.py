@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 from starlette.types import Message, Receive, Scope, Send
@@ -30,6 +33,36 @@ def test_a_worker_with_more_expected_work_than_allowed_refuses_at_once() -> None
             backend.gate.set()
             assert await stuck == 4
             assert await pool.submit("plan", 5, WAIT_S) == 10  # the backlog drained with the job
+
+    run(main())
+
+
+def test_a_kind_is_timed_before_its_answer_is_back() -> None:
+    """A caller that submits again the moment it has its answer must find the kind timed: were the time recorded
+    after the answer went back, its next jobs would count as free and pass ``max_backlog_s``. The worker is held
+    just after it hands its first answer back, where a late recording would not have happened yet."""
+    backend = Backend()
+    answered, resume = threading.Event(), threading.Event()
+
+    async def main() -> None:
+        async with started(backend, devices=("cpu",), max_backlog_s=1e-9) as pool:
+            post = pool._post
+
+            def post_then_hold(callback: Callable[..., None], *args: Any) -> None:
+                post(callback, *args)
+                if not answered.is_set():
+                    answered.set()
+                    resume.wait(WAIT_S)
+
+            pool._post = post_then_hold
+            try:
+                assert await pool.submit("plan", 1, WAIT_S) == 2
+                (queued,) = await admit(pool.submit("plan", 2, WAIT_S))  # waits: the worker is held
+                with pytest.raises(Overloaded):
+                    await pool.submit("plan", 3, WAIT_S)
+            finally:
+                resume.set()
+            assert await queued == 4
 
     run(main())
 
