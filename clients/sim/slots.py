@@ -127,7 +127,7 @@ class SlotProcesses:
                     target=_serve_slot,
                     args=(bases[slot % len(bases)], settings, publish, self._tasks, self._results),
                     name=f"sim-slot-{slot}",
-                    daemon=True,  # a parent that dies takes its slots with it
+                    daemon=True,  # a parent that exits, even by an exception, takes its slots with it
                 )
                 process.start()
                 self._processes.append(process)
