@@ -16,8 +16,15 @@ The rules, on a Gaussian-blurred frame in Lab (lightness L and chroma, 0..255 sc
   far off, a crack), which have one too; a line's gradients share one direction, loose stones' do not;
 * traffic cone: saturated orange or red (HSV hue ≤ 22 or ≥ 170 on OpenCV's 0..179 scale, S ≥ 130, V ≥ 110).
 
-Frames wider than 640 px are analysed at 640 px wide, the scale the thresholds were set at, and the masks scaled
-back. Candidate pixels are cleaned by a morphological opening and closing and split into connected regions; regions
+The brightness and colour rules run on the frame at ``_SURFACE_WIDTH`` (320 px) wide, where they find what they
+found at 640 px in a third of the time (``aras perception``: the same IoU for potholes and gravel, a little more
+for puddles); fine texture and cones need more pixels, so they are analysed at ``_DETAIL_WIDTH`` (640 px), the
+scale the thresholds were set at: the texture measured there is averaged down to the surface scale, and cones are
+found on the blurred surface frame brought back up (smooth, so that costs them little: 0.35 IoU against 0.38 at
+full resolution, where at 320 px they fall to 0.32). Frames are never enlarged, and the masks come back at the
+frame's size.
+
+Candidate pixels are cleaned by a morphological opening and closing and split into connected regions; regions
 under 0.05 % of the frame are noise. Surface regions touching the top of the road band continue above the
 assumed horizon (sky, buildings, vehicles), so they are dropped. Known blind spots: shadows and dark vehicles
 look like potholes, white paint across the lane and blue cars like puddles, red cars like cones.
@@ -56,7 +63,8 @@ _PAINT_MIN_ANGLE = math.radians(30.0)
 _CONE_MIN_SATURATION = 130
 _CONE_MIN_VALUE = 110
 _MIN_AREA_RATIO = 0.0005
-_WORK_WIDTH = 640
+_SURFACE_WIDTH = 320
+_DETAIL_WIDTH = 640
 _FEW_REGIONS = 8
 """Up to this many regions, each one's area is counted on its own mask (which is made anyway) rather than by a
 histogram of the labels, which costs as much as about ten masks."""
@@ -112,33 +120,59 @@ def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None, potholes: b
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
         raise InputError("frame", f"must be a non-empty (H, W, 3) uint8 BGR image, got {frame.dtype} {frame.shape}")
     height, width = frame.shape[:2]
-    work = frame
-    if width > _WORK_WIDTH:
-        size = (_WORK_WIDTH, max(1, round(height * _WORK_WIDTH / width)))
-        work = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-    scale = _Scale.of(*work.shape[:2])
-    blurred = cv2.GaussianBlur(work, (0, 0), scale.blur_sigma)
-    top = int(ROAD_TOP * work.shape[0])
-    findings = _surface_findings(work[top:], blurred[top:], scale, potholes)
-    findings = [(kind, np.pad(band, ((top, 0), (0, 0))), strength) for kind, band, strength in findings]
-    cone_scale = scale if cone_min_pixels is None else dataclasses.replace(scale, min_area=cone_min_pixels)
+    detail = _at_most(frame, _DETAIL_WIDTH)
+    surface = _at_most(detail, _SURFACE_WIDTH)
+    detail_scale, scale = _Scale.of(*detail.shape[:2]), _Scale.of(*surface.shape[:2])
+    blurred = cv2.GaussianBlur(surface, (0, 0), scale.blur_sigma)
+    top = int(ROAD_TOP * surface.shape[0])
+    texture = _band_texture(detail, detail_scale, (surface.shape[1], surface.shape[0] - top))
+    findings = [
+        (kind, _resize_mask(np.pad(band, ((top, 0), (0, 0))), *detail.shape[:2]), strength)
+        for kind, band, strength in _surface_findings(blurred[top:], texture, scale, potholes)
+    ]
+    if blurred.shape != detail.shape:
+        blurred = cv2.resize(blurred, (detail.shape[1], detail.shape[0]), interpolation=cv2.INTER_LINEAR)
+    cone_scale = (
+        detail_scale if cone_min_pixels is None else dataclasses.replace(detail_scale, min_area=cone_min_pixels)
+    )
     findings += _cone_findings(cv2.cvtColor(blurred, cv2.COLOR_BGR2HSV), cone_scale)
     return [_cue(kind, _resize_mask(mask, height, width), strength) for kind, mask, strength in findings]
+
+
+def _at_most(image: np.ndarray, width: int) -> np.ndarray:
+    """``image`` shrunk (by area) to ``width`` px wide if it is wider."""
+    height, own_width = image.shape[:2]
+    if own_width <= width:
+        return image
+    return cv2.resize(image, (width, max(1, round(height * width / own_width))), interpolation=cv2.INTER_AREA)
+
+
+def _band_texture(detail: np.ndarray, scale: _Scale, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``_texture_density`` of the road band of the frame at the detail scale, averaged down to ``size`` (width,
+    height): the surface band's."""
+    top = int(ROAD_TOP * detail.shape[0])
+    fields = _texture_density(cv2.cvtColor(detail[top:], cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
+    if fields[0].shape[::-1] == size:
+        return fields
+    density, stony = (cv2.resize(field, size, interpolation=cv2.INTER_AREA) for field in fields)
+    return density, stony
 
 
 _Finding = tuple[str, np.ndarray, float]
 """Kind, region mask and strength, in the coordinates of the image analysed."""
 
 
-def _surface_findings(raw: np.ndarray, blurred: np.ndarray, scale: _Scale, potholes: bool) -> list[_Finding]:
-    """Potholes (if asked), puddles and gravel in the road band (``raw`` and ``blurred`` are the frame's rows below
-    ROAD_TOP)."""
+def _surface_findings(
+    blurred: np.ndarray, texture: tuple[np.ndarray, np.ndarray], scale: _Scale, potholes: bool
+) -> list[_Finding]:
+    """Potholes (if asked), puddles and gravel in the road band: ``blurred`` is the blurred frame's rows below
+    ROAD_TOP, ``texture`` their (density, stony) fields."""
     lab = cv2.cvtColor(blurred, cv2.COLOR_BGR2Lab)
     lightness = lab[..., 0]
     b = lab[..., 2].astype(np.int32) - 128
     grey = chroma_squared(lab) < _MAX_GREY_CHROMA**2
     contrast = lightness.astype(np.float32) - _road_level(lightness)
-    density, stony = _texture_density(cv2.cvtColor(raw, cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
+    density, stony = texture
     findings: list[_Finding] = []
     if potholes:
         findings += [
@@ -216,10 +250,17 @@ def _coarse_gradient(lightness: np.ndarray, sigma: float) -> np.ndarray:
 def _off_lines(image: np.ndarray, busy: np.ndarray, window: int) -> np.ndarray:
     """The ``busy`` pixels whose window's gradients do not share one direction: where the structure tensor's
     coherence is at most _LINE_COHERENCE, found by comparing (λ1 − λ2)² with c · (λ1 + λ2)² rather than dividing
-    (flat windows, where both are 0, are not lines). The comparison is made at the busy pixels only, a few of all."""
+    (flat windows, where both are 0, are not lines). The comparison is made at the busy pixels only, a few of all.
+
+    The window means are a separable filter of 1/window taps, in float32 arithmetic: ``cv2.blur`` of a float
+    image sums in double and took 1.24 ms here against 0.73, and on 252 simulator frames of all seven scenarios
+    not one pixel's answer changed."""
     dx, dy = (cv2.Sobel(image, cv2.CV_32F, *order) for order in ((1, 0), (0, 1)))
     at = np.flatnonzero(busy)
-    jxx, jyy, jxy = (cv2.blur(product, (window, window)).reshape(-1)[at] for product in (dx * dx, dy * dy, dx * dy))
+    taps = np.full(window, 1.0 / window, np.float32)
+    jxx, jyy, jxy = (
+        cv2.sepFilter2D(product, -1, taps, taps).reshape(-1)[at] for product in (dx * dx, dy * dy, dx * dy)
+    )
     trace = jxx + jyy
     spread = jxx - jyy
     stones = np.zeros_like(busy)
@@ -228,8 +269,11 @@ def _off_lines(image: np.ndarray, busy: np.ndarray, window: int) -> np.ndarray:
 
 
 def _median_count(values: np.ndarray) -> float:
-    """The median of non-negative whole numbers, by counting them: np.median's answer, several times faster."""
-    at_most = np.cumsum(np.bincount(values.ravel()))
+    """The median of non-negative whole numbers below 2¹⁶, by counting them: np.median's answer, several times
+    faster. OpenCV's histogram counts 16-bit values four times faster than np.bincount (exactly: a bin a value)."""
+    bins = int(values.max()) + 1
+    counts = cv2.calcHist([values.astype(np.uint16, copy=False)], [0], None, [bins], [0, bins])
+    at_most = np.cumsum(counts.ravel(), dtype=np.float64)  # float32 counts are exact; their sums need not be
     middle = [int(np.searchsorted(at_most, rank, side="right")) for rank in ((values.size - 1) // 2, values.size // 2)]
     return sum(middle) / 2
 

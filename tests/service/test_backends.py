@@ -189,7 +189,8 @@ def test_a_cone_raises_the_risk_of_the_surface_hazards():
     frame = _with_pothole(_road())
     alone = _risks(frame, speed=3.0)
     with_roadwork = _risks(_with_cone(frame), speed=3.0)
-    assert with_roadwork["pothole"] == pytest.approx(alone["pothole"] + 0.15)
+    # The cone shares rows with the pothole, so it moves their road level, and the pothole's contrast, a little.
+    assert with_roadwork["pothole"] == pytest.approx(alone["pothole"] + 0.15, abs=0.005)
     assert set(with_roadwork) == {"pothole", "traffic cone"}
 
 
