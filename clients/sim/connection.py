@@ -4,13 +4,17 @@ The loop makes two requests a step on a machine it may share with the service, s
 client is CPU the service does not get. Through ``http.client`` the simulator spends 1.5 ms less CPU a step than
 through httpx (``aras bench loop``'s client_cpu_ms_per_step: 16.8 and 17.2 through httpx, 15.4 and 15.4 here, in
 alternate runs on this 2-core machine). Multipart bodies are still built by httpx, so they are encoded exactly as
-any httpx client encodes them."""
+any httpx client encodes them.
+
+A request is sent at once and its answer read when asked for (``send_json``, ``send_form`` and ``Pending``), so
+one thread can have the service work on two requests, on two connections, while it renders the next frame."""
 
 from __future__ import annotations
 
 import http.client
 import json
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -33,10 +37,25 @@ class ServiceError(Exception):
         super().__init__(f"{method} {path} answered {status}: {body[:500].decode(errors='replace')}")
 
 
+@dataclass(frozen=True, eq=False)
+class Pending:
+    """A request sent whose answer has not been read yet; ``result()`` reads it (once)."""
+
+    connection: ServiceConnection
+    path: str
+    content: bytes
+    content_type: str
+
+    def result(self) -> Any:
+        """The answer's JSON; raises ServiceError on an error status."""
+        return self.connection.answer(self)
+
+
 class ServiceConnection:
-    """One connection, one request at a time (give each thread that makes requests its own). A connection the
-    server closed while idle is opened again, once, for the next request. It goes straight to the service: unlike
-    httpx, it takes no proxy from the environment (a bike's computer talks to its service directly)."""
+    """One connection, one request at a time (give each thread that makes requests its own): a request's answer is
+    read before the next request is sent. A connection the server closed while idle is opened again, once, for the
+    next request. It goes straight to the service: unlike httpx, it takes no proxy from the environment (a bike's
+    computer talks to its service directly)."""
 
     def __init__(self, base_url: str, timeout_s: float = 60.0) -> None:
         parts = urlsplit(base_url)
@@ -46,26 +65,51 @@ class ServiceConnection:
         self._connection = connection(parts.hostname, parts.port, timeout=timeout_s)
         self._prefix = parts.path.rstrip("/")
         self._base_url = base_url.rstrip("/")
+        self._waiting: Pending | None = None
 
     def post_json(self, path: str, body: object) -> Any:
-        return self._post(path, json.dumps(body, allow_nan=False).encode(), "application/json")
+        return self.send_json(path, body).result()
 
     def post_form(self, path: str, fields: Mapping[str, str], files: Uploads) -> Any:
-        request = httpx.Request("POST", self._base_url + path, data=fields, files=files)
-        return self._post(path, request.read(), request.headers["content-type"])
+        return self.send_form(path, fields, files).result()
 
-    def _post(self, path: str, content: bytes, content_type: str) -> Any:
-        headers = {"Content-Type": content_type}
+    def send_json(self, path: str, body: object) -> Pending:
+        return self._send(path, json.dumps(body, allow_nan=False).encode(), "application/json")
+
+    def send_form(self, path: str, fields: Mapping[str, str], files: Uploads) -> Pending:
+        request = httpx.Request("POST", self._base_url + path, data=fields, files=files)
+        return self._send(path, request.read(), request.headers["content-type"])
+
+    def _send(self, path: str, content: bytes, content_type: str) -> Pending:
+        if self._waiting is not None:
+            raise RuntimeError(f"POST {self._waiting.path}'s answer must be read before another request is sent")
+        pending = Pending(self, path, content, content_type)
         try:
-            self._connection.request("POST", self._prefix + path, content, headers)
-            response = self._connection.getresponse()
-        except _STALE:
+            self._request(pending)
+        except _STALE:  # the server closed the idle connection before this request went out
             self._connection.close()
-            self._connection.request("POST", self._prefix + path, content, headers)
+            self._request(pending)
+        self._waiting = pending
+        return pending
+
+    def _request(self, pending: Pending) -> None:
+        headers = {"Content-Type": pending.content_type}
+        self._connection.request("POST", self._prefix + pending.path, pending.content, headers)
+
+    def answer(self, pending: Pending) -> Any:
+        """The answer to ``pending``, the request this connection sent last."""
+        if pending is not self._waiting:
+            raise RuntimeError(f"POST {pending.path}'s answer was read already")
+        self._waiting = None
+        try:
+            response = self._connection.getresponse()
+        except _STALE:  # closed while idle, as the request went out: it never reached the service, so send it again
+            self._connection.close()
+            self._request(pending)
             response = self._connection.getresponse()
         body = response.read()
         if response.status >= 400:
-            raise ServiceError("POST", path, response.status, body)
+            raise ServiceError("POST", pending.path, response.status, body)
         return json.loads(body)
 
     def close(self) -> None:

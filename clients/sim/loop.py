@@ -11,14 +11,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from clients.sim.bike import BikeState, TruthBike
-from clients.sim.connection import ServiceConnection, Uploads
+from clients.sim.connection import Pending, ServiceConnection, Uploads
 from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
 from clients.sim.render import CameraPose, Frame, Renderer
 from clients.sim.rider import Rider
@@ -211,7 +210,7 @@ class ClosedLoop:
         """``on_step`` is called after every /plan (its time counts in the trial's wall time)."""
         self.settings = settings
         self.on_step = on_step
-        # /riskmap and /plan are asked from two threads at once (the map of this frame while the plan of this
+        # A step's /riskmap and /plan are both in flight at once (the map of this frame while the plan of this
         # step), so each has a connection of its own.
         self._maps = ServiceConnection(base_url)
         self._plans = ServiceConnection(base_url)
@@ -223,14 +222,9 @@ class ClosedLoop:
         self._maps.close()
         self._plans.close()
 
-    def _riskmap(
-        self, uploads: Uploads, frame: Frame, state: BikeState, method: Method, scene_id: str
-    ) -> dict[str, Any]:
+    def _send_riskmap(self, uploads: Uploads, frame: Frame, state: BikeState, method: Method, scene_id: str) -> Pending:
         mode = "no-vlm" if method == "no-vlm" else "full"
-        return self._maps.post_form("/riskmap", riskmap_fields(frame, state, mode, scene_id), uploads)
-
-    def _plan(self, body: dict[str, object]) -> dict[str, Any]:
-        return self._plans.post_json("/plan", body)
+        return self._maps.send_form("/riskmap", riskmap_fields(frame, state, mode, scene_id), uploads)
 
     def run(self, scenario: Scenario, trial_index: int, method: Method, run_id: str = "sim") -> TrialOutcome:
         """Trial ``trial_index`` of ``scenario`` in the simulator (the same trial for the same seed and index)."""
@@ -265,54 +259,51 @@ class ClosedLoop:
         steps = math.ceil(settings.max_time_s / settings.dt_s)
         started = time.perf_counter()
         state, camera, frame, uploads = observation(environment.state(), 0)
-        with (
-            ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-environment") as ahead,
-            ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-riskmap") as mapper,
-        ):
-            for step in range(steps):
-                t = step * settings.dt_s
-                # A rider acts on a recommendation only after the reaction delay, so the next state and its frame
-                # do not depend on this step's plan: they are made on another thread while the service works.
-                # The random draws keep their order (the rider's, the bike's, the camera's), so results do not
-                # change with the overlap.
-                upcoming = ahead.submit(advance, rider.apply(t), step + 1) if rider.lags else None
-                mapping = None
-                if uploads is not None and frame is not None:
-                    scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
-                    mapping = mapper.submit(self._riskmap, uploads, frame, state, method, scene_id)
-                    if not settings.pipeline or riskmap is None:  # the first plan waits for a map
-                        riskmap, map_frame, mapping = mapping.result(), frame, None
-                # /plan samples the map in the camera of the frame the map was made from.
-                planned_in = map_frame or frame
-                riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
-                plan_camera = camera if planned_in is None else planned_in.camera
-                body = plan_body(state, environment.goal, plan_camera, riskmap_id, desired, steer_rate)
-                answer = self._plan(body)
-                accel, steer_rate = answer["a"], answer["delta_dot"]
-                if self.on_step is not None:
-                    assert planned_in is not None  # frames are drawn for an observer
-                    self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
-                rider.recommend(t, accel, steer_rate)
-                if mapping is not None:  # the next step plans on this frame's map
-                    riskmap, map_frame = mapping.result(), frame
-                previous_yaw = state.yaw
-                state, camera, frame, uploads = upcoming.result() if upcoming else advance(rider.apply(t), step + 1)
-                yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
-                rows.append(
-                    (
-                        t + settings.dt_s,
-                        state.x,
-                        state.y,
-                        state.yaw,
-                        state.v,
-                        state.lean,
-                        state.steer,
-                        state.v * yaw_rate,
-                    )
+        for step in range(steps):
+            t = step * settings.dt_s
+            # A rider acts on a recommendation only after the reaction delay, so the next state and its frame do
+            # not depend on this step's plan: they are made while the service works on this step's requests. The
+            # random draws keep their order (the rider's, the bike's, the camera's) either way.
+            applied = rider.apply(t) if rider.lags else None
+            mapping = None
+            if uploads is not None and frame is not None:
+                scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
+                mapping = self._send_riskmap(uploads, frame, state, method, scene_id)
+                if not settings.pipeline or riskmap is None:  # the first plan waits for a map
+                    riskmap, map_frame, mapping = mapping.result(), frame, None
+            # /plan samples the map in the camera of the frame the map was made from.
+            planned_in = map_frame or frame
+            riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
+            plan_camera = camera if planned_in is None else planned_in.camera
+            body = plan_body(state, environment.goal, plan_camera, riskmap_id, desired, steer_rate)
+            planning = self._plans.send_json("/plan", body)
+            upcoming = None if applied is None else advance(applied, step + 1)
+            answer = planning.result()
+            accel, steer_rate = answer["a"], answer["delta_dot"]
+            if self.on_step is not None:
+                assert planned_in is not None  # frames are drawn for an observer
+                self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
+            rider.recommend(t, accel, steer_rate)
+            if mapping is not None:  # the next step plans on this frame's map
+                riskmap, map_frame = mapping.result(), frame
+            previous_yaw = state.yaw
+            state, camera, frame, uploads = upcoming or advance(rider.apply(t), step + 1)
+            yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
+            rows.append(
+                (
+                    t + settings.dt_s,
+                    state.x,
+                    state.y,
+                    state.yaw,
+                    state.v,
+                    state.lean,
+                    state.steer,
+                    state.v * yaw_rate,
                 )
-                at_goal = math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M
-                if at_goal or environment.road.to_road(state.x, state.y)[0] >= goal_s:
-                    break
+            )
+            at_goal = math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M
+            if at_goal or environment.road.to_road(state.x, state.y)[0] >= goal_s:
+                break
         wall = time.perf_counter() - started
         columns = list(zip(*rows))
         record = TrialRecord(

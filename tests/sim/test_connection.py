@@ -1,5 +1,5 @@
-"""The closed loop's keep-alive connection: JSON and multipart posts, error answers, and a connection the server
-dropped while idle."""
+"""The closed loop's keep-alive connection: JSON and multipart posts, requests in flight while their answers are
+read later, error answers, and a connection the server dropped while idle."""
 
 from __future__ import annotations
 
@@ -46,6 +46,32 @@ def test_a_connection_dropped_while_idle_is_opened_again():
         connection.close()
     assert [answer["path"] for answer in answers] == ["/plan/0", "/plan/1", "/plan/2"]
     assert len(stub.requests) == 3  # each sent once
+
+
+def test_requests_on_two_connections_are_in_flight_together_and_answered_when_read():
+    with StubService(_echo) as stub:
+        maps, plans = ServiceConnection(stub.url), ServiceConnection(stub.url)
+        mapping = maps.send_form("/riskmap", {"speed": "3.0"}, {"image": ("f.jpg", b"jpeg", "image/jpeg")})
+        planning = plans.send_json("/plan", {"state": {"x": 1.5}})
+        planned, mapped = planning.result(), mapping.result()  # read in the other order than sent
+        maps.close()
+        plans.close()
+    assert planned["path"] == "/plan" and mapped["path"] == "/riskmap"
+    assert sorted(request.path for request in stub.requests) == ["/plan", "/riskmap"]
+
+
+def test_a_connection_has_one_request_in_flight_and_each_answer_is_read_once():
+    with StubService(_echo) as stub:
+        connection = ServiceConnection(stub.url)
+        pending = connection.send_json("/plan/0", {})
+        with pytest.raises(RuntimeError, match=r"POST /plan/0's answer must be read before another request"):
+            connection.send_json("/plan/1", {})
+        assert pending.result()["path"] == "/plan/0"
+        with pytest.raises(RuntimeError, match="read already"):
+            pending.result()
+        assert connection.post_json("/plan/2", {})["path"] == "/plan/2"  # the connection goes on
+        connection.close()
+    assert [request.path for request in stub.requests] == ["/plan/0", "/plan/2"]
 
 
 def test_a_url_that_is_not_http_is_refused():
