@@ -1,9 +1,13 @@
 """In-process worker pool: one thread per device entry, each owning its models and fed by its own bounded queue.
 
-Threads are enough because torch and OpenCV release the GIL while they compute. Jobs of a batchable kind that
-arrive close together are handed to the handler as one batch. Admission is bounded twice: by each queue's length,
-and by the time its jobs are expected to take (recent handler time per job of each kind), so that under overload
-the excess is refused at once instead of waiting in a queue longer than it is worth.
+Threads are enough because torch and OpenCV release the GIL while they compute. They are not free on the CPU,
+though: measured on a 2-core machine, a risk map and a plan computed side by side by two threads of one process
+each took 35–50 % more CPU than in two processes, and a thread running Python in bursts beside them (as the event
+loop does) added 15–18 %. Worker processes would save that but copy each frame, its depth and its map across.
+
+Jobs of a batchable kind that arrive close together are handed to the handler as one batch. Admission is bounded
+twice: by each queue's length, and by the time its jobs are expected to take (recent handler time per job of each
+kind), so that under overload the excess is refused at once instead of waiting in a queue longer than it is worth.
 
 All pool bookkeeping (which jobs are outstanding, which workers are alive, their backlogs) lives on the event loop
 thread; worker threads only report back through ``loop.call_soon_threadsafe``, so none of that state needs a lock.
