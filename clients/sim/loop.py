@@ -287,7 +287,7 @@ class ClosedLoop:
             if mapping is not None:  # the next step plans on this frame's map
                 riskmap, map_frame = mapping.result(), frame
             previous_yaw = state.yaw
-            state, camera, frame, uploads = upcoming or advance(rider.apply(t), step + 1)
+            state, camera, frame, uploads = upcoming if upcoming is not None else advance(rider.apply(t), step + 1)
             yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
             rows.append(
                 (

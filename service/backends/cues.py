@@ -16,13 +16,13 @@ The rules, on a Gaussian-blurred frame in Lab (lightness L and chroma, 0..255 sc
   far off, a crack), which have one too; a line's gradients share one direction, loose stones' do not;
 * traffic cone: saturated orange or red (HSV hue ≤ 22 or ≥ 170 on OpenCV's 0..179 scale, S ≥ 130, V ≥ 110).
 
-The brightness and colour rules run on the frame at ``_SURFACE_WIDTH`` (320 px) wide, where they find what they
-found at 640 px in a third of the time (``aras perception``: the same IoU for potholes and gravel, a little more
-for puddles); fine texture and cones need more pixels, so they are analysed at ``_DETAIL_WIDTH`` (640 px), the
-scale the thresholds were set at: the texture measured there is averaged down to the surface scale, and cones are
-found on the blurred surface frame brought back up (smooth, so that costs them little: 0.35 IoU against 0.38 at
-full resolution, where at 320 px they fall to 0.32). Frames are never enlarged, and the masks come back at the
-frame's size.
+The brightness and colour rules run on the frame at ``_SURFACE_WIDTH`` (320 px) wide, a quarter of the pixels,
+where they find what they found at 640 px (``aras perception``: the same IoU for potholes and gravel, a little
+more for puddles; ``find_cues`` takes 4.3 ms a frame here against 6.75). Fine texture and cones need more pixels,
+so they are analysed at ``_DETAIL_WIDTH`` (640 px), the scale the thresholds were set at: the texture measured
+there is averaged down to the surface scale, and cones are found on the blurred surface frame brought back up
+(smooth, so that costs them little: 0.35 IoU against 0.38 at full resolution, where at 320 px they fall to 0.32).
+Frames are never enlarged, and the masks come back at the frame's size.
 
 Candidate pixels are cleaned by a morphological opening and closing and split into connected regions; regions
 under 0.05 % of the frame are noise. Surface regions touching the top of the road band continue above the
