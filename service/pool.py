@@ -2,8 +2,9 @@
 
 Threads are enough because torch and OpenCV release the GIL while they compute. They are not free on the CPU,
 though: measured on a 2-core machine, a risk map and a plan computed side by side by two threads of one process
-each took 35–50 % more CPU than in two processes, and a thread running Python in bursts beside them (as the event
-loop does) added 15–18 %. Worker processes would save that but copy each frame, its depth and its map across.
+each took 30–55 % more CPU than one after the other (in two processes, side by side, nothing more), and a thread
+running Python in bursts beside them (as the event loop does) added 15–18 %. Worker processes would save that but
+copy each frame, its depth and its map across.
 
 Jobs of a batchable kind that arrive close together are handed to the handler as one batch. Admission is bounded
 twice: by each queue's length, and by the time its jobs are expected to take (recent handler time per job of each
