@@ -127,7 +127,7 @@ def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None, potholes: b
     top = int(ROAD_TOP * surface.shape[0])
     texture = _band_texture(detail, detail_scale, (surface.shape[1], surface.shape[0] - top))
     findings = [
-        (kind, _resize_mask(np.pad(band, ((top, 0), (0, 0))), *detail.shape[:2]), strength)
+        (kind, np.pad(band, ((top, 0), (0, 0))), strength)
         for kind, band, strength in _surface_findings(blurred[top:], texture, scale, potholes)
     ]
     if blurred.shape != detail.shape:
@@ -159,7 +159,7 @@ def _band_texture(detail: np.ndarray, scale: _Scale, size: tuple[int, int]) -> t
 
 
 _Finding = tuple[str, np.ndarray, float]
-"""Kind, region mask and strength, in the coordinates of the image analysed."""
+"""Kind, region mask and strength, in the coordinates of the image analysed (the surface or the detail scale)."""
 
 
 def _surface_findings(
