@@ -112,5 +112,12 @@ class ServiceConnection:
             raise ServiceError("POST", pending.path, response.status, body)
         return json.loads(body)
 
+    def discard(self) -> None:
+        """Drop the answer of a request sent and not read (a caller that failed before reading it), by closing the
+        connection: the next request opens it again. Nothing to do when no answer is unread."""
+        if self._waiting is not None:
+            self._waiting = None
+            self._connection.close()
+
     def close(self) -> None:
         self._connection.close()

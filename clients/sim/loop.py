@@ -234,6 +234,16 @@ class ClosedLoop:
 
     def drive(self, environment: Environment, method: Method, rider: Rider, scene_prefix: str) -> TrialOutcome:
         """One trial in ``environment`` until the goal or the time limit; ``scene_prefix`` names its scenes."""
+        try:
+            return self._drive(environment, method, rider, scene_prefix)
+        except BaseException:
+            # A trial that failed between sending a step's requests and reading their answers must not leave them
+            # unread: the connections would refuse the next trial's requests.
+            self._maps.discard()
+            self._plans.discard()
+            raise
+
+    def _drive(self, environment: Environment, method: Method, rider: Rider, scene_prefix: str) -> TrialOutcome:
         settings = self.settings
         desired = settings.desired_speed_mps or max(environment.state().v, 1.0)
 

@@ -184,6 +184,30 @@ def test_a_trial_failing_in_a_slot_process_fails_the_run_saying_why(short_scenar
         pass
 
 
+class _BikeThatFails(SimEnvironment):
+    """The simulator's bike, but its second step raises: while the service works on that step's requests."""
+
+    def __init__(self, trial, rng) -> None:
+        super().__init__(trial, rng)
+        self.steps = 0
+
+    def step(self, accel: float, steer_rate: float, dt: float):
+        self.steps += 1
+        if self.steps == 2:
+            raise RuntimeError("the truth bike failed")
+        return super().step(accel, steer_rate, dt)
+
+
+def test_a_trial_that_fails_mid_step_leaves_the_loop_able_to_drive_the_next(short_scenario: Path):
+    scenario = load_scenario(short_scenario)
+    rng = trial_rng(scenario, 0)
+    with StubService(_stub_service) as stub, ClosedLoop(stub.url, LoopSettings(max_time_s=0.5)) as loop:
+        with pytest.raises(RuntimeError, match="the truth bike failed"):
+            loop.drive(_BikeThatFails(scenario.trial(0), rng), "full", Rider(rng=rng), "failing")
+        outcome = loop.run(scenario, 0, "full")
+    assert outcome.record.steps == 10
+
+
 def test_a_slot_process_that_dies_fails_the_run_instead_of_hanging(short_scenario: Path):
     """A slot killed mid-trial (as the OOM killer would) never answers; the run must say so, not wait forever."""
     slots: list[SlotProcesses] = []

@@ -74,6 +74,21 @@ def test_a_connection_has_one_request_in_flight_and_each_answer_is_read_once():
     assert [request.path for request in stub.requests] == ["/plan/0", "/plan/2"]
 
 
+def test_an_answer_discarded_unread_leaves_the_connection_ready_for_the_next_request():
+    with StubService(_echo) as stub:
+        connection = ServiceConnection(stub.url)
+        pending = connection.send_json("/plan/0", {})
+        connection.discard()
+        assert connection.post_json("/plan/1", {})["path"] == "/plan/1"
+        with pytest.raises(RuntimeError, match="read already"):
+            pending.result()
+        connection.discard()  # nothing unread: nothing to do
+        assert connection.post_json("/plan/2", {})["path"] == "/plan/2"
+        connection.close()
+    # The dropped request went out on a connection of its own, so the stub may record it in any order.
+    assert sorted(request.path for request in stub.requests)[-2:] == ["/plan/1", "/plan/2"]
+
+
 def test_a_url_that_is_not_http_is_refused():
     with pytest.raises(ValueError, match="http"):
         ServiceConnection("ftp://127.0.0.1:21")
