@@ -19,6 +19,7 @@ from collections.abc import Iterator, Sequence
 from multiprocessing.process import BaseProcess
 from typing import Any
 
+import cv2
 import httpx
 
 from clients.sim.loop import ClosedLoop, LoopSettings, Method, TrialOutcome
@@ -103,6 +104,10 @@ def _serve_slot(base: str, settings: LoopSettings, publish: bool, tasks: Any, re
     """A slot process: drive the trials taken from ``tasks`` until it says stop (None), answering on ``results``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the slots
     tune_allocator()  # as the CLI does: a spawned process does not run it
+    # The cores are the services' and the other slots' too: OpenCV's threads (the renderer's remap) only add their
+    # hand-offs. A frame and its uploads took 14.1 ms of CPU on one thread against 15.4 ms on two (medians of 8
+    # interleaved blocks of 30 frames, on a busy host).
+    cv2.setNumThreads(1)
     with contextlib.ExitStack() as stack:
         loop = _closed_loop(stack, base, settings, publish)
         results.put(("ready", None, None))
