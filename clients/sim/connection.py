@@ -99,7 +99,7 @@ class ServiceConnection:
     def answer(self, pending: Pending) -> Any:
         """The answer to ``pending``, the request this connection sent last."""
         if pending is not self._waiting:
-            raise RuntimeError(f"POST {pending.path}'s answer was read already")
+            raise RuntimeError(f"POST {pending.path}'s answer was read or discarded already")
         self._waiting = None
         try:
             response = self._connection.getresponse()

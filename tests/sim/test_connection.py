@@ -67,7 +67,7 @@ def test_a_connection_has_one_request_in_flight_and_each_answer_is_read_once():
         with pytest.raises(RuntimeError, match=r"POST /plan/0's answer must be read before another request"):
             connection.send_json("/plan/1", {})
         assert pending.result()["path"] == "/plan/0"
-        with pytest.raises(RuntimeError, match="read already"):
+        with pytest.raises(RuntimeError, match="was read or discarded already"):
             pending.result()
         assert connection.post_json("/plan/2", {})["path"] == "/plan/2"  # the connection goes on
         connection.close()
@@ -80,7 +80,7 @@ def test_an_answer_discarded_unread_leaves_the_connection_ready_for_the_next_req
         pending = connection.send_json("/plan/0", {})
         connection.discard()
         assert connection.post_json("/plan/1", {})["path"] == "/plan/1"
-        with pytest.raises(RuntimeError, match="read already"):
+        with pytest.raises(RuntimeError, match="was read or discarded already"):
             pending.result()
         connection.discard()  # nothing unread: nothing to do
         assert connection.post_json("/plan/2", {})["path"] == "/plan/2"
