@@ -74,6 +74,20 @@ class TruthBike:
             return math.copysign(lock, lean) if lean else 0.0
         return max(-lock, min(lock, GRAVITY * math.tan(lean) / (v * v)))
 
+    def steady_turn(self, v: float, curvature: float) -> tuple[float, float]:
+        """The steering and lean ``(δ, φ)`` of a bike holding a turn of ``curvature`` (1/m, > 0 left) at speed
+        ``v``: the fork's ``atan(κ L)``, and the lean that steering settles to (each within its limit)."""
+        p = self.params
+        steer = max(-p.max_steer, min(p.max_steer, math.atan(curvature * p.wheelbase)))
+        return steer, self._settled_lean(v, steer)
+
+    def _settled_lean(self, v: float, steer: float) -> float:
+        """The lean the lag approaches at speed ``v`` and steering ``steer``: ``atan(v² tan δ / (g L))``, within
+        the lean limit."""
+        p = self.params
+        target = math.atan(v * v * math.tan(steer) / (GRAVITY * p.wheelbase))
+        return max(-p.max_lean, min(p.max_lean, target))  # past it tyres or pegs give out: it runs wide
+
     def lateral_accel(self, state: BikeState) -> float:
         """Centripetal acceleration ``v² κ`` (m/s², > 0 to the left), without the noise terms."""
         return state.v * state.v * self.curvature(state.v, state.lean)
@@ -99,9 +113,7 @@ class TruthBike:
             moving = v > 0 or accel > 0  # a standing bike is not pushed about by the disturbances
             v_new = max(0.0, v + (accel + (accel_noise if moving else 0.0)) * h)  # brakes stop it, never reverse
             steer = max(-p.max_steer, min(p.max_steer, steer + steer_rate * h))
-            target = math.atan(v_new * v_new * math.tan(steer) / (GRAVITY * p.wheelbase))
-            target = max(-p.max_lean, min(p.max_lean, target))  # past it tyres or pegs give out: it runs wide
-            lean += (target - lean) * lean_blend
+            lean += (self._settled_lean(v_new, steer) - lean) * lean_blend
             yaw_rate = v_new * self.curvature(v_new, lean) + (yaw_rate_noise if moving else 0.0)
             heading = yaw + 0.5 * yaw_rate * h
             speed = 0.5 * (v + v_new)

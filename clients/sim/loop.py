@@ -95,7 +95,10 @@ class SimEnvironment:
         self._bike = TruthBike(self.params, rng=rng)
         self._renderer = Renderer(trial.intrinsics, trial.mount)
         x, y, yaw, speed = trial.start
-        self._state = BikeState(x=x, y=y, yaw=yaw, v=speed, steer=0.0, lean=0.0)
+        # A bike that starts on a bend is already holding the turn the road asks for, as a rider arriving
+        # there would be, not upright (it would run wide before it could lean in); on a straight road, upright.
+        steer, lean = self._bike.steady_turn(speed, self.road.curvature(float(self.road.offset(x, y))))
+        self._state = BikeState(x=x, y=y, yaw=yaw, v=speed, steer=steer, lean=lean)
 
     def state(self) -> BikeState:
         return self._state

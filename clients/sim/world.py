@@ -55,6 +55,11 @@ class Road:
         from_right = np.asarray(offset) - self.right_edge_m
         return np.maximum(-from_right, from_right - self.width_m)
 
+    def curvature(self, offset: float) -> float:
+        """Signed curvature (1/m, > 0 bending left) of the line at ``offset`` from the reference line: 0 on a
+        straight road, ``1 / (R - offset)`` on an arc."""
+        return 0.0 if self.radius_m is None else 1.0 / (self.radius_m - offset)
+
     def centerline(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World ``(x, y, heading)`` of the reference line at arc length ``s``."""
         s = np.asarray(s, dtype=np.float64)

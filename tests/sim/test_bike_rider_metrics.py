@@ -68,6 +68,23 @@ def test_constant_steering_settles_on_the_steady_turn_circle_after_a_lag():
     assert ab * bc * ca / (4 * area) == pytest.approx(1.0 / steady_curvature, rel=1e-3)
 
 
+def test_a_bike_started_in_its_steady_turn_holds_the_circle_from_the_first_step():
+    speed, radius = 10.0, 60.0
+    bike = _quiet_bike()
+    steer, lean = bike.steady_turn(speed, 1.0 / radius)
+    assert steer == pytest.approx(math.atan(PARAMS.wheelbase / radius))
+    assert lean == pytest.approx(math.atan(speed**2 / (GRAVITY * radius)))  # about 9.7°, as the lean's own law says
+    states = _drive(bike, BikeState(0.0, -radius, 0.0, speed, steer, lean), 0.0, 0.0, 100)
+    # Centred on the origin, every point stays on the circle (to the integrator's micrometres): no lag to roll
+    # into the turn first. Started upright with the same steering, the bike runs wide first.
+    assert max(abs(math.hypot(s.x, s.y) - radius) for s in states) < 1e-4
+    upright = _drive(bike, BikeState(0.0, -radius, 0.0, speed, steer, 0.0), 0.0, 0.0, 100)
+    assert math.hypot(upright[-1].x, upright[-1].y) - radius > 0.5
+    assert bike.steady_turn(speed, 0.0) == (0.0, 0.0)
+    assert bike.steady_turn(speed, -1.0 / radius) == (-steer, -lean)
+    assert bike.steady_turn(speed, 1.0)[0] == PARAMS.max_steer  # a turn tighter than the lock: the lock
+
+
 def test_commands_beyond_the_limits_are_clipped():
     states = _drive(_quiet_bike(), BikeState(0.0, 0.0, 0.0, 5.0, 0.0, 0.0), 100.0, 10.0, 40)
     assert states[1].v == pytest.approx(5.0 + PARAMS.max_accel * DT)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import uuid
@@ -19,6 +20,7 @@ from clients.sim.rider import Rider
 from clients.sim.run import drive_cells, drive_trials, run_sim, service_url, service_urls
 from clients.sim.scenario import load_scenario
 from clients.sim.slots import Progress, SlotDiedError, SlotProcesses, TrialFailedError, job_slots, progress_line
+from service.core.dynamics import GRAVITY
 from tests.stub_service import StubRequest, StubService
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
@@ -45,6 +47,21 @@ def test_a_short_closed_loop_reaches_its_goal(short_scenario: Path, method: str)
     assert trial["goal_reached"] and 2.0 < trial["time_to_goal_s"] < 6.0
     assert 0.0 <= trial["exposure_distance_m"] < 3.0  # it rode past the pothole
     assert trial["control_hz"] > 0 and trial["max_lean_deg"] < 45.0
+
+
+def test_a_trial_on_a_bend_starts_in_the_turn_the_road_asks_for():
+    """Upright on a bend, the bike ran wide before it had leaned in (1.5 m out in the puddle-in-bend's first
+    20 m, whatever the method); it starts leaned into the bend now, and upright on a straight road."""
+    scenario = load_scenario(SCENARIOS / "puddle-in-bend-leaned.json")
+    bend = scenario.trial(0)
+    start = SimEnvironment(bend, trial_rng(scenario, 0)).state()
+    road, speed = bend.world.road, bend.start[3]
+    radius = road.radius_m - float(road.offset(start.x, start.y))
+    assert start.lean == pytest.approx(math.atan(speed**2 / (GRAVITY * radius)), rel=1e-3)  # about 10° left
+    assert start.lean > 0.15 and start.steer > 0
+    straight = load_scenario(SCENARIOS / "paper-1-small-pothole-in-lane.json")
+    upright = SimEnvironment(straight.trial(0), trial_rng(straight, 0)).state()
+    assert (upright.lean, upright.steer) == (0.0, 0.0)
 
 
 class _PromptRider(Rider):

@@ -56,6 +56,19 @@ def test_arc_bends_the_way_its_radius_says() -> None:
     assert left.to_world(0.0, 1.0) == pytest.approx((0.0, 1.0))  # offset > 0 is to the left
 
 
+def test_curvature_is_that_of_the_line_at_the_offset() -> None:
+    left, right = Road("arc", 50.0, radius_m=40.0), Road("arc", 50.0, radius_m=-40.0)
+    assert STRAIGHT.curvature(1.5) == 0.0
+    assert left.curvature(0.0) == pytest.approx(1 / 40.0)
+    assert left.curvature(2.0) == pytest.approx(1 / 38.0)  # inside a left bend: tighter
+    assert right.curvature(2.0) == pytest.approx(-1 / 42.0)  # outside a right bend: wider
+    # As the line's own geometry says: its heading turns by the curvature per metre along it.
+    s, offset = np.array([10.0, 10.5]), np.array([2.0, 2.0])
+    x, y = left.to_world(s, offset)
+    turned = float(np.arctan2(np.diff(y), np.diff(x))[0]) - float(left.centerline(10.0)[2])
+    assert 2 * turned / math.hypot(float(np.diff(x)[0]), float(np.diff(y)[0])) == pytest.approx(1 / 38.0, rel=1e-3)
+
+
 def test_road_rejects_a_missing_radius() -> None:
     with pytest.raises(ValueError, match="radius_m"):
         Road("arc", 50.0)
