@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from service.backends.base import MetricDepth, Segment
-from service.backends.cues import KINDS, ROAD_TOP, Cue, find_cues
+from service.backends.cues import KINDS, Cue, find_cues
 from service.backends.relief import find_depressions
 
 # Phrases a reasoner may use for the cue kinds. A water-filled pothole can look like either, so it gets both.
@@ -58,11 +58,6 @@ class ClassicalSegmenter:
         ]
 
 
-LOOK_AHEAD_M = 20.0
-"""With depth, the appearance cues look for surface hazards on the road up to this far ahead (z-depth), from the
-row where the fitted road plane lies this far off; without, from ``ROAD_TOP``, which a camera pitched down (the
-simulator's 7°) puts about 14 m ahead. Further off a 2 m puddle is under 3 rows of a 640×360 frame high; at 25 and
-30 m, gravel was found falsely in 4 % of ``aras perception``'s frames, at 20 m in none."""
 CONE_MIN_FACE_M2 = 0.02
 """With depth, a traffic cone's size floor is its face in square metres (a road cone's is about 0.1 m²)."""
 _CONE_MIN_PIXELS = 12
@@ -76,23 +71,13 @@ def _regions(
     if depth is None:
         return [(cue.kind, cue.mask, cue.strength) for cue in find_cues(frame)]
     regions = []
-    for cue in find_cues(frame, cone_min_pixels=_CONE_MIN_PIXELS, potholes=False, road_top=_road_top(depth)):
+    for cue in find_cues(frame, cone_min_pixels=_CONE_MIN_PIXELS, potholes=False):
         if cue.kind == "traffic cone" and _face_m2(cue, depth) < CONE_MIN_FACE_M2:
             continue
         regions.append((cue.kind, cue.mask, cue.strength))
     if potholes_wanted:
         regions += [("pothole", hole.mask, hole.strength) for hole in find_depressions(depth)]
     return regions
-
-
-def _road_top(depth: MetricDepth) -> float:
-    """Where the road band starts, as a fraction of the frame's height: LOOK_AHEAD_M ahead on the fitted road
-    plane, never lower than ``ROAD_TOP`` (a camera pitched up, or a plane that leaves the frame) nor above it."""
-    geometry = depth.geometry
-    row = None if geometry is None else geometry.top_row_within(LOOK_AHEAD_M)
-    if row is None:
-        return ROAD_TOP
-    return min(ROAD_TOP, max(0.0, row / depth.depth.shape[0]))
 
 
 def _face_m2(cue: Cue, depth: MetricDepth) -> float:

@@ -1,10 +1,8 @@
 """Classical computer-vision hazard cues, the one detector behind the heuristic reasoner and classical segmenter.
 
-This is not a learned model and not a VLM: fixed rules on brightness, colour and texture. Without more to go on,
-the camera is assumed roughly level, so the road is taken to be the frame below ``ROAD_TOP`` (45 % of the height,
-just above a level camera's horizon at mid-height); a caller that knows where the road lies (the classical
-segmenter, from depth) gives the band's top instead. Surface hazards are looked for only in that band, traffic
-cones anywhere.
+This is not a learned model and not a VLM: fixed rules on brightness, colour and texture. The camera is assumed
+roughly level, so the road is taken to be the frame below ``ROAD_TOP`` (45 % of the height, just above a level
+camera's horizon at mid-height); surface hazards are looked for only there, traffic cones anywhere.
 
 The rules, on a Gaussian-blurred frame in Lab (lightness L and chroma, 0..255 scales) and HSV:
 
@@ -113,16 +111,12 @@ def _odd(value: int) -> int:
     return value if value % 2 else value + 1
 
 
-def find_cues(
-    frame: np.ndarray, cone_min_pixels: int | None = None, potholes: bool = True, road_top: float = ROAD_TOP
-) -> list[Cue]:
+def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None, potholes: bool = True) -> list[Cue]:
     """Every hazard cue in an (H, W, 3) uint8 BGR frame, in KINDS order; deterministic and stateless.
 
     ``cone_min_pixels`` replaces the size floor for traffic cones (in pixels of the image analysed), for a
     caller that judges their size in metres instead: a cone 20 m ahead is a few dozen pixels. ``potholes=False``
-    skips the pothole cues, for a caller that finds potholes another way (the other cues stay the same).
-    ``road_top``: the fraction of the frame's height where the road band starts, for a caller that knows where
-    the road lies (from depth); ``ROAD_TOP`` otherwise."""
+    skips the pothole cues, for a caller that finds potholes another way (the other cues stay the same)."""
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
         raise InputError("frame", f"must be a non-empty (H, W, 3) uint8 BGR image, got {frame.dtype} {frame.shape}")
     height, width = frame.shape[:2]
@@ -130,8 +124,8 @@ def find_cues(
     surface = _at_most(detail, _SURFACE_WIDTH)
     detail_scale, scale = _Scale.of(*detail.shape[:2]), _Scale.of(*surface.shape[:2])
     blurred = cv2.GaussianBlur(surface, (0, 0), scale.blur_sigma)
-    top = int(road_top * surface.shape[0])
-    texture = _band_texture(detail, detail_scale, (surface.shape[1], surface.shape[0] - top), road_top)
+    top = int(ROAD_TOP * surface.shape[0])
+    texture = _band_texture(detail, detail_scale, (surface.shape[1], surface.shape[0] - top))
     findings = [
         (kind, np.pad(band, ((top, 0), (0, 0))), strength)
         for kind, band, strength in _surface_findings(blurred[top:], texture, scale, potholes)
@@ -153,12 +147,10 @@ def _at_most(image: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(image, (width, max(1, round(height * width / own_width))), interpolation=cv2.INTER_AREA)
 
 
-def _band_texture(
-    detail: np.ndarray, scale: _Scale, size: tuple[int, int], road_top: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """``_texture_density`` of the road band (from ``road_top``) of the frame at the detail scale, averaged down
-    to ``size`` (width, height): the surface band's."""
-    top = int(road_top * detail.shape[0])
+def _band_texture(detail: np.ndarray, scale: _Scale, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``_texture_density`` of the road band of the frame at the detail scale, averaged down to ``size`` (width,
+    height): the surface band's."""
+    top = int(ROAD_TOP * detail.shape[0])
     fields = _texture_density(cv2.cvtColor(detail[top:], cv2.COLOR_BGR2Lab)[..., 0], scale.texture_window)
     if fields[0].shape[::-1] == size:
         return fields

@@ -190,22 +190,6 @@ class RoadGeometry:
         # In place; a pixel without depth gets the height of depth 0, the camera's.
         return along_ray.mul_(self.depth).add_(offset).masked_fill_(~self.valid, offset)
 
-    def top_row_within(self, z_m: float) -> float | None:
-        """The highest image row (fractional, may lie outside the frame) at which the road plane is ``z_m`` ahead
-        (z-depth) in some column: above it, the frame sees no road nearer than that. None when the plane does not
-        run away below the camera (one through the camera, or seen edge on)."""
-        normal, offset, k = self.plane.normal.tolist(), self.plane.offset, self.intrinsics
-        if offset <= 0 or abs(normal[1]) < 1e-6:
-            return None
-        # A pixel's ray (x/z, y/z, 1) meets the plane z ahead where normal·ray = -offset / z; the row this gives is
-        # linear in the column, so the highest is at one of the frame's side columns.
-        rows = []
-        for column in (0.0, self.depth.shape[1] - 1.0):
-            x_over_z = (column - k.cx) / k.fx
-            y_over_z = (-offset / z_m - normal[2] - normal[0] * x_over_z) / normal[1]
-            rows.append(k.cy + k.fy * y_over_z)
-        return min(rows)
-
     def with_depth(self, mask: torch.Tensor | np.ndarray) -> tuple[Window, torch.Tensor] | None:
         """The window holding a region's (H, W) ``mask`` and, within it, the region's pixels that have depth; None
         when none do. Work on a region then touches its window, not the frame."""

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.core.camera import CameraMount, backproject_depth, backproject_pixels, project_points
+from service.core.camera import backproject_depth, project_points
 from service.core.errors import InputError
 from service.core.road_plane import RoadPlaneParams, depths_below_frame_plane, estimate_hazard_depths, road_geometry
 from service.synthetic import Pothole, road_scene
@@ -105,27 +105,3 @@ def test_the_height_and_window_points_are_those_of_the_back_projected_frame():
     torch.testing.assert_close(geometry.height.double(), height, atol=1e-6, rtol=0)
     window = (slice(200, 260), slice(300, 380))
     torch.testing.assert_close(geometry.points(window).double(), points[window], atol=1e-5, rtol=0)
-
-
-def test_the_top_row_within_a_distance_is_where_the_road_plane_lies_that_far_ahead():
-    scene = road_scene([])
-    geometry = road_geometry(scene.depth, scene.intrinsics)
-    assert geometry is not None
-    rotation = torch.tensor(scene.extrinsics.rotation, dtype=torch.float64)
-    center = torch.tensor(scene.extrinsics.camera_center, dtype=torch.float64)
-    rows = []
-    for z_m in (10.0, 20.0, 40.0):
-        row = geometry.top_row_within(z_m)
-        assert row is not None
-        rows.append(row)
-        # The pixel at that row, z_m deep, back-projected by the core camera model, lies on the road (world z 0),
-        # in the frame's side columns and its centre alike (the camera is not rolled).
-        for column in (0.0, 319.5, 639.0):
-            point = backproject_pixels(
-                torch.tensor(row, dtype=torch.float64),
-                torch.tensor(column, dtype=torch.float64),
-                torch.tensor(z_m, dtype=torch.float64),
-                scene.intrinsics.tensor(dtype=torch.float64),
-            )
-            assert float((rotation.T @ point + center)[2]) == pytest.approx(0.0, abs=0.01)
-    assert rows[0] > rows[1] > rows[2] > scene.intrinsics.cy - scene.intrinsics.fy * np.tan(CameraMount().pitch)

@@ -26,8 +26,6 @@ from clients.sim.perception import (
 from clients.sim.scenario import Scenario, load_scenario
 from clients.sim.triptych import triptych
 from service.backends.base import MetricDepth, ReasonedHazard, Reasoning, Segment
-from service.backends.classical import ClassicalSegmenter
-from service.backends.cues import find_cues
 from service.cli import main
 from service.server import serving_in_thread
 from service.settings import Settings
@@ -176,15 +174,3 @@ def test_a_remote_reasoner_is_awaited_on_one_event_loop_for_the_whole_run(tiny):
     assert report["reasoner"] == MODEL and report["notes"] == [report["notes"][-1]]  # only the segmenter's note
     assert report["degraded_frames"] == 0 and len(stub.bodies) == len(DISTANCES_M)
     assert report["reasoner_naming"]["overall"]["named"] == len(DISTANCES_M)
-
-
-def test_with_depth_the_cues_look_as_far_as_the_road_plane_says():
-    """The simulator's camera, pitched 7° down, puts ROAD_TOP about 14 m ahead: gravel 12–14 m off lay above the
-    band the appearance cues searched. With depth the band starts where the road plane is LOOK_AHEAD_M ahead."""
-    scenario = load_scenario(SCENARIOS / "gravel-on-curve.json")
-    for _, frame in approach_frames(scenario, 0, (14.0, 12.0)):
-        gravel = frame.instances == 1
-        depth = MetricDepth(frame.depth, frame.intrinsics)
-        assert not any(cue.kind == "gravel" for cue in find_cues(frame.image, potholes=False))
-        (segment,) = ClassicalSegmenter().segment(frame.image, ["gravel"], depth)
-        assert (segment.mask & gravel).sum() / (segment.mask | gravel).sum() > 0.5
