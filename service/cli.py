@@ -99,6 +99,9 @@ def _parser() -> argparse.ArgumentParser:
     evaluation = commands.add_parser("eval", help="the paper's three scenarios x three methods, like its Table I")
     evaluation.add_argument("--trials", type=int, help="per scenario and method; default: each scenario's own")
     evaluation.add_argument(
+        "--scenarios", nargs="+", help="scenario JSON files; default: the paper's three (clients/sim/scenarios/paper-*)"
+    )
+    evaluation.add_argument(
         "--url",
         action="append",
         default=[],
@@ -195,10 +198,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "eval":
         from pathlib import Path
 
-        from clients.sim.evaluate import evaluate_and_write, table
+        from clients.sim.evaluate import PAPER_SCENARIOS, evaluate_and_write, table
 
         report, written = evaluate_and_write(
             Path(args.out),
+            scenarios=args.scenarios or PAPER_SCENARIOS,
             trials=args.trials,
             urls=args.url,
             settings=_loop_settings(args),

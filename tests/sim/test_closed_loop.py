@@ -121,6 +121,22 @@ def test_eval_writes_a_table_i_shaped_table_results_and_figures(short_scenario: 
     assert figure is not None and figure.shape[1] > figure.shape[0]  # the road runs left to right
 
 
+def test_aras_eval_evaluates_the_scenario_files_it_is_given(short_scenario: Path, tmp_path: Path, capsys):
+    from service.cli import main
+
+    command = ["eval", "--scenarios", str(short_scenario), "--trials", "1", "--jobs", "1", "--out", str(tmp_path)]
+    assert main([*command, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [(e["scenario"], e["method"], e["trials"]) for e in report["entries"]] == [
+        ("short-paper-1", method, 1) for method in ("dwa", "no-vlm", "full")
+    ]
+    assert {path.name for path in tmp_path.iterdir()} == {
+        "results.json",
+        "trajectories-short-paper-1.png",
+        "triptych-short-paper-1.png",
+    }
+
+
 def test_the_demo_prints_a_table_i_row_per_method_and_writes_its_figures(short_scenario: Path, tmp_path: Path, capsys):
     from clients.sim.demo import run_demo
 
