@@ -49,6 +49,9 @@ class LoopSettings:
     max_time_s: float = 20.0
     desired_speed_mps: float | None = None
     """The planner's v_max; None keeps the trial's start speed as the speed the rider wants."""
+    route_lookahead_s: float = 3.0
+    """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed (``route_goal``):
+    the planner's default horizon, so that the rollouts that follow the bend end nearest it."""
 
 
 class Environment(Protocol):
@@ -58,7 +61,8 @@ class Environment(Protocol):
     hazards: tuple[Hazard, ...]
     """Ground truth, for the metrics only."""
     road: Road
-    """The road, for the metrics and for where a trial ends (the methods are not told where it ends)."""
+    """The road, for the metrics, for where a trial ends, and for the route to the goal that a navigation unit
+    would give (``route_goal``); the methods are not told where the asphalt ends."""
     jpeg_quality: int
     """How the camera's frames are compressed for upload."""
     params: BikeParams
@@ -175,6 +179,24 @@ def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
     }
 
 
+ROUTE_MIN_LOOKAHEAD_M = 10.0
+
+
+def route_goal(road: Road, goal: tuple[float, float], state: BikeState, lookahead_s: float) -> tuple[float, float]:
+    """The goal /plan is given: the trial's own on a straight road; on a bend, the point of the goal's line (its
+    offset along the road) ``lookahead_s`` ahead at the bike's speed, at least ROUTE_MIN_LOOKAHEAD_M, until the
+    goal is nearer: the route a navigation unit gives. Aimed at a goal 40 m round a bend, the planner cut across
+    its inside, into the other lane on a left bend."""
+    goal_s, goal_offset = (float(value) for value in road.to_road(*goal))
+    if road.curvature(goal_offset) == 0.0:
+        return goal
+    ahead = float(road.arc_length(state.x, state.y)) + max(ROUTE_MIN_LOOKAHEAD_M, state.v * lookahead_s)
+    if ahead >= goal_s:
+        return goal
+    x, y = road.to_world(ahead, goal_offset)
+    return float(x), float(y)
+
+
 def plan_body(
     state: BikeState,
     goal: tuple[float, float],
@@ -288,7 +310,8 @@ class ClosedLoop:
             planned_in = map_frame or frame
             riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
             plan_camera = camera if planned_in is None else planned_in.camera
-            body = plan_body(state, environment.goal, plan_camera, riskmap_id, desired, steer_rate)
+            goal = route_goal(environment.road, environment.goal, state, settings.route_lookahead_s)
+            body = plan_body(state, goal, plan_camera, riskmap_id, desired, steer_rate)
             planning = self._plans.send_json("/plan", body)
             upcoming = None if applied is None else advance(applied, step + 1)
             answer = planning.result()

@@ -14,12 +14,22 @@ import cv2
 import httpx
 import pytest
 
+from clients.sim.bike import BikeState
 from clients.sim.evaluate import run_eval, table, write_results
-from clients.sim.loop import ClosedLoop, LoopSettings, SimEnvironment, StepView, trial_rng
+from clients.sim.loop import (
+    ROUTE_MIN_LOOKAHEAD_M,
+    ClosedLoop,
+    LoopSettings,
+    SimEnvironment,
+    StepView,
+    route_goal,
+    trial_rng,
+)
 from clients.sim.rider import Rider
 from clients.sim.run import drive_cells, drive_trials, run_sim, service_url, service_urls
 from clients.sim.scenario import load_scenario
 from clients.sim.slots import Progress, SlotDiedError, SlotProcesses, TrialFailedError, job_slots, progress_line
+from clients.sim.world import Road
 from service.core.dynamics import GRAVITY
 from tests.stub_service import StubRequest, StubService
 
@@ -62,6 +72,22 @@ def test_a_trial_on_a_bend_starts_in_the_turn_the_road_asks_for():
     straight = load_scenario(SCENARIOS / "paper-1-small-pothole-in-lane.json")
     upright = SimEnvironment(straight.trial(0), trial_rng(straight, 0)).state()
     assert (upright.lean, upright.steer) == (0.0, 0.0)
+
+
+def test_on_a_bend_plan_is_given_the_route_a_horizon_ahead_and_on_a_straight_road_the_goal():
+    bend = Road("arc", 90.0, radius_m=60.0)
+    goal = tuple(float(v) for v in bend.to_world(75.0, 0.5))
+    at = tuple(float(v) for v in bend.to_world(20.0, -1.0))
+    state = BikeState(x=at[0], y=at[1], yaw=0.0, v=10.0, steer=0.0, lean=0.0)
+    x, y = route_goal(bend, goal, state, 3.0)
+    s, offset = bend.to_road(x, y)
+    assert (float(s), float(offset)) == pytest.approx((20.0 + 30.0, 0.5))  # 3 s at 10 m/s, on the goal's line
+    slow = replace(state, v=1.0)
+    assert float(bend.to_road(*route_goal(bend, goal, slow, 3.0))[0]) == pytest.approx(20.0 + ROUTE_MIN_LOOKAHEAD_M)
+    near = tuple(float(v) for v in bend.to_world(60.0, 0.0))
+    assert route_goal(bend, goal, replace(state, x=near[0], y=near[1]), 3.0) == goal  # the goal is within reach
+    straight = Road("straight", 100.0)
+    assert route_goal(straight, (75.0, 0.0), BikeState(5.0, 0.0, 0.0, 10.0, 0.0, 0.0), 3.0) == (75.0, 0.0)
 
 
 class _PromptRider(Rider):
