@@ -180,13 +180,14 @@ def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
 
 
 ROUTE_MIN_LOOKAHEAD_M = 10.0
+"""However slow the bike, the route's point /plan steers for on a bend lies at least this far ahead."""
 
 
 def route_goal(road: Road, goal: tuple[float, float], state: BikeState, lookahead_s: float) -> tuple[float, float]:
     """The goal /plan is given: the trial's own on a straight road; on a bend, the point of the goal's line (its
     offset along the road) ``lookahead_s`` ahead at the bike's speed, at least ROUTE_MIN_LOOKAHEAD_M, until the
-    goal is nearer: the route a navigation unit gives. Aimed at a goal 40 m round a bend, the planner cut across
-    its inside, into the other lane on a left bend."""
+    goal is nearer: the route a navigation unit gives. Aimed at a goal up to 75 m round a bend, the planner cut
+    across its inside, into the other lane on a left bend."""
     goal_s, goal_offset = (float(value) for value in road.to_road(*goal))
     if road.curvature(goal_offset) == 0.0:
         return goal

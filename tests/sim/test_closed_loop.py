@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import httpx
+import numpy as np
 import pytest
 
 from clients.sim.bike import BikeState
@@ -88,6 +89,18 @@ def test_on_a_bend_plan_is_given_the_route_a_horizon_ahead_and_on_a_straight_roa
     assert route_goal(bend, goal, replace(state, x=near[0], y=near[1]), 3.0) == goal  # the goal is within reach
     straight = Road("straight", 100.0)
     assert route_goal(straight, (75.0, 0.0), BikeState(5.0, 0.0, 0.0, 10.0, 0.0, 0.0), 3.0) == (75.0, 0.0)
+
+
+def test_plain_dwa_keeps_to_its_lane_through_a_bend():
+    """Aimed at the trial's goal round the bend, it cut across the inside, 5 m left of its lane's centre and off
+    the asphalt; steering for the route's point ahead, it follows its lane (plain DWA draws no frames: quick)."""
+    path = SCENARIOS / "puddle-in-bend-leaned.json"
+    report = run_sim(path, "dwa", trials=1)
+    (trial,) = report["trials_detail"]
+    assert trial["goal_reached"] and trial["off_road_m"] == 0.0
+    (route,) = report["paths"]
+    _, offset = load_scenario(path).trial(0).world.road.to_road(np.array(route["x"]), np.array(route["y"]))
+    assert float(np.abs(offset).max()) < 0.5  # its start is drawn up to 0.2 m off the lane's centre
 
 
 class _PromptRider(Rider):
