@@ -90,14 +90,17 @@ def _heat_view(client: httpx.Client, riskmap_id: str) -> np.ndarray:
 def write_triptychs(
     scenario_paths: Sequence[str | Path], out_dir: Path, client: httpx.Client, backends: Backends | None = None
 ) -> list[Path]:
-    """``triptych-<scenario>.png`` per scenario with a pothole: trial 0, ``TRIPTYCH_DISTANCE_M`` before its first
-    pothole, the risk map from the service at ``client``'s base URL; ``backends`` default to the configured ones."""
+    """``triptych-<scenario>.png`` per scenario with hazards: trial 0, ``TRIPTYCH_DISTANCE_M`` before its first
+    pothole (else its first hazard), the risk map from the service at ``client``'s base URL; ``backends`` default
+    to the configured ones."""
     written = []
     with contextlib.ExitStack() as stack:
         backends = backends or stack.enter_context(configured_backends())
         for path in scenario_paths:
             scenario = load_scenario(path)
-            view = next(approach_frames(scenario, 0, (TRIPTYCH_DISTANCE_M,), kinds=("pothole",)), None)
+            distances = (TRIPTYCH_DISTANCE_M,)
+            view = next(approach_frames(scenario, 0, distances, kinds=("pothole",)), None)
+            view = view or next(approach_frames(scenario, 0, distances), None)
             if view is None:
                 continue
             viewpoint, frame = view

@@ -156,11 +156,16 @@ def test_a_triptych_is_three_panels_and_the_middle_one_shows_the_segments():
 
 
 def test_eval_draws_the_services_risk_map_beside_the_segmentation(tiny, tmp_path):
-    report = {"entries": [{"scenario": "paper-1-small-pothole-in-lane", "path": str(tiny)} for _ in range(2)]}
-    (written,) = write_triptych_figures(report, tmp_path)  # one per scenario, on a service started for it
-    assert written.name == "triptych-paper-1-small-pothole-in-lane.png"
-    image = cv2.imread(str(written))
-    assert image is not None and image.shape[1] == 3 * 640 and image.shape[0] > 360
+    gravel = _one_trial_copy(tmp_path, "gravel-on-curve")  # no pothole: the frame before its first hazard
+    report = {"entries": [{"path": str(path)} for path in (tiny, tiny, gravel)]}
+    written = write_triptych_figures(report, tmp_path)  # one per scenario, on a service started for it
+    assert [path.name for path in written] == [
+        "triptych-paper-1-small-pothole-in-lane.png",
+        "triptych-gravel-on-curve.png",
+    ]
+    for path in written:
+        image = cv2.imread(str(path))
+        assert image is not None and image.shape[1] == 3 * 640 and image.shape[0] > 360
 
 
 def test_a_remote_reasoner_is_awaited_on_one_event_loop_for_the_whole_run(tiny):
