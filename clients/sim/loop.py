@@ -50,8 +50,9 @@ class LoopSettings:
     desired_speed_mps: float | None = None
     """The planner's v_max; None keeps the trial's start speed as the speed the rider wants."""
     route_lookahead_s: float = 3.0
-    """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed (``route_goal``):
-    the planner's default horizon, so that the rollouts that follow the bend end nearest it."""
+    """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed
+    (``Route.steering_goal``): the planner's default horizon, so that the rollouts that follow the bend end nearest
+    it."""
 
 
 class Environment(Protocol):
@@ -62,7 +63,7 @@ class Environment(Protocol):
     """Ground truth, for the metrics only."""
     road: Road
     """The road, for the metrics, for where a trial ends, and for the route to the goal that a navigation unit
-    would give (``route_goal``); the methods are not told where the asphalt ends."""
+    would give (``Route``); the methods are not told where the asphalt ends."""
     jpeg_quality: int
     """How the camera's frames are compressed for upload."""
     params: BikeParams
@@ -183,19 +184,26 @@ ROUTE_MIN_LOOKAHEAD_M = 10.0
 """However slow the bike, the route's point /plan steers for on a bend lies at least this far ahead."""
 
 
-def route_goal(road: Road, goal: tuple[float, float], state: BikeState, lookahead_s: float) -> tuple[float, float]:
-    """The goal /plan is given: the trial's own on a straight road; on a bend, the point of the goal's line (its
-    offset along the road) ``lookahead_s`` ahead at the bike's speed, at least ROUTE_MIN_LOOKAHEAD_M, until the
-    goal is nearer: the route a navigation unit gives. Aimed at a goal up to 75 m round a bend, the planner cut
-    across its inside, into the other lane on a left bend."""
-    goal_s, goal_offset = (float(value) for value in road.to_road(*goal))
-    if road.curvature(goal_offset) == 0.0:
-        return goal
-    ahead = float(road.arc_length(state.x, state.y)) + max(ROUTE_MIN_LOOKAHEAD_M, state.v * lookahead_s)
-    if ahead >= goal_s:
-        return goal
-    x, y = road.to_world(ahead, goal_offset)
-    return float(x), float(y)
+class Route:
+    """A trial's way to its goal along the road, as a navigation unit knows it: the goal's line (its offset from
+    the road's reference line) and how far along the road the goal lies."""
+
+    def __init__(self, road: Road, goal: tuple[float, float]) -> None:
+        self.road, self.goal = road, goal
+        self.goal_s, self.goal_offset = (float(value) for value in road.to_road(*goal))
+
+    def steering_goal(self, state: BikeState, lookahead_s: float) -> tuple[float, float]:
+        """The goal /plan is given: the trial's own on a straight road; on a bend, the point of the goal's line
+        ``lookahead_s`` ahead at the bike's speed, at least ROUTE_MIN_LOOKAHEAD_M, until the goal is nearer.
+        Aimed at a goal up to 75 m round a bend, the planner cut across its inside, into the other lane on a left
+        bend."""
+        if self.road.curvature(self.goal_offset) == 0.0:
+            return self.goal
+        ahead = float(self.road.arc_length(state.x, state.y)) + max(ROUTE_MIN_LOOKAHEAD_M, state.v * lookahead_s)
+        if ahead >= self.goal_s:
+            return self.goal
+        x, y = self.road.to_world(ahead, self.goal_offset)
+        return float(x), float(y)
 
 
 def plan_body(
@@ -287,7 +295,7 @@ class ClosedLoop:
         def advance(applied: tuple[float, float], step: int) -> Observation:
             return observation(environment.step(*applied, settings.dt_s), step)
 
-        goal_s, _ = environment.road.to_road(*environment.goal)
+        route = Route(environment.road, environment.goal)
         rows: list[tuple[float, ...]] = []
         riskmap: dict[str, Any] | None = None
         map_frame: Frame | None = None
@@ -311,7 +319,7 @@ class ClosedLoop:
             planned_in = map_frame or frame
             riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
             plan_camera = camera if planned_in is None else planned_in.camera
-            goal = route_goal(environment.road, environment.goal, state, settings.route_lookahead_s)
+            goal = route.steering_goal(state, settings.route_lookahead_s)
             body = plan_body(state, goal, plan_camera, riskmap_id, desired, steer_rate)
             planning = self._plans.send_json("/plan", body)
             upcoming = None if applied is None else advance(applied, step + 1)
@@ -339,7 +347,7 @@ class ClosedLoop:
                 )
             )
             at_goal = math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M
-            if at_goal or environment.road.to_road(state.x, state.y)[0] >= goal_s:
+            if at_goal or environment.road.arc_length(state.x, state.y) >= route.goal_s:
                 break
         wall = time.perf_counter() - started
         columns = list(zip(*rows))

@@ -98,13 +98,12 @@ def write_triptychs(
         backends = backends or stack.enter_context(configured_backends())
         for path in scenario_paths:
             scenario = load_scenario(path)
-            distances = (TRIPTYCH_DISTANCE_M,)
-            view = next(approach_frames(scenario, 0, distances, kinds=("pothole",)), None)
-            view = view or next(approach_frames(scenario, 0, distances), None)
+            trial = scenario.trial(0)
+            kinds = ("pothole",) if any(hazard.kind == "pothole" for hazard in trial.world.hazards) else None
+            view = next(approach_frames(scenario, 0, (TRIPTYCH_DISTANCE_M,), kinds), None)
             if view is None:
                 continue
             viewpoint, frame = view
-            trial = scenario.trial(0)
             speed = trial.start[3]
             state = BikeState(x=viewpoint.x, y=viewpoint.y, yaw=viewpoint.yaw, v=speed, steer=0.0, lean=0.0)
             response = client.post(

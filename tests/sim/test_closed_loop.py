@@ -21,9 +21,9 @@ from clients.sim.loop import (
     ROUTE_MIN_LOOKAHEAD_M,
     ClosedLoop,
     LoopSettings,
+    Route,
     SimEnvironment,
     StepView,
-    route_goal,
     trial_rng,
 )
 from clients.sim.rider import Rider
@@ -80,15 +80,19 @@ def test_on_a_bend_plan_is_given_the_route_a_horizon_ahead_and_on_a_straight_roa
     goal = tuple(float(v) for v in bend.to_world(75.0, 0.5))
     at = tuple(float(v) for v in bend.to_world(20.0, -1.0))
     state = BikeState(x=at[0], y=at[1], yaw=0.0, v=10.0, steer=0.0, lean=0.0)
-    x, y = route_goal(bend, goal, state, 3.0)
+    x, y = Route(bend, goal).steering_goal(state, 3.0)
     s, offset = bend.to_road(x, y)
     assert (float(s), float(offset)) == pytest.approx((20.0 + 30.0, 0.5))  # 3 s at 10 m/s, on the goal's line
     slow = replace(state, v=1.0)
-    assert float(bend.to_road(*route_goal(bend, goal, slow, 3.0))[0]) == pytest.approx(20.0 + ROUTE_MIN_LOOKAHEAD_M)
+    assert float(bend.to_road(*Route(bend, goal).steering_goal(slow, 3.0))[0]) == pytest.approx(
+        20.0 + ROUTE_MIN_LOOKAHEAD_M
+    )
     near = tuple(float(v) for v in bend.to_world(60.0, 0.0))
-    assert route_goal(bend, goal, replace(state, x=near[0], y=near[1]), 3.0) == goal  # the goal is within reach
+    assert (
+        Route(bend, goal).steering_goal(replace(state, x=near[0], y=near[1]), 3.0) == goal
+    )  # the goal is within reach
     straight = Road("straight", 100.0)
-    assert route_goal(straight, (75.0, 0.0), BikeState(5.0, 0.0, 0.0, 10.0, 0.0, 0.0), 3.0) == (75.0, 0.0)
+    assert Route(straight, (75.0, 0.0)).steering_goal(BikeState(5.0, 0.0, 0.0, 10.0, 0.0, 0.0), 3.0) == (75.0, 0.0)
 
 
 def test_plain_dwa_keeps_to_its_lane_through_a_bend():
