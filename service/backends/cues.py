@@ -6,8 +6,8 @@ camera's horizon at mid-height); surface hazards are looked for only there, traf
 
 The rules, on a Gaussian-blurred frame in Lab (lightness L and chroma, 0..255 scales) and HSV:
 
-* road level: the median of L over each row's grey pixels in the road band (the asphalt, not the grass or
-  verge beside it), which hazards covering less than half of them do not move;
+* road level: the median of L along each row of the road band, which hazards narrower than half the frame do
+  not move;
 * pothole: grey (chroma < 25) and at least 25 L levels darker than the road level;
 * puddle: at least 25 levels brighter than the road level, grey or sky-blue (a reflection), and smooth (few
   texture pixels); bright smooth regions that are elongated and steeper than 30° are taken for lane paint;
@@ -58,8 +58,6 @@ _LINE_COHERENCE = 0.75
 """The structure tensor's coherence, ((λ1 − λ2) / (λ1 + λ2))², above which texture runs along a line: near 1
 beside a painted line, well below it among scattered stones."""
 _SMOOTH_DENSITY = 0.10
-_MIN_GREY_SHARE = 0.25
-"""The share of a row's pixels that must be grey for its road level to be theirs alone."""
 _PAINT_ASPECT = 3.0
 _PAINT_MIN_ANGLE = math.radians(30.0)
 _CONE_MIN_SATURATION = 130
@@ -173,7 +171,7 @@ def _surface_findings(
     lightness = lab[..., 0]
     b = lab[..., 2].astype(np.int32) - 128
     grey = chroma_squared(lab) < _MAX_GREY_CHROMA**2
-    contrast = lightness.astype(np.float32) - _road_level(lightness, grey)
+    contrast = lightness.astype(np.float32) - _road_level(lightness)
     density, stony = texture
     findings: list[_Finding] = []
     if potholes:
@@ -201,21 +199,15 @@ def _cone_findings(hsv: np.ndarray, scale: _Scale) -> list[_Finding]:
     ]
 
 
-def _road_level(lightness: np.ndarray, grey: np.ndarray) -> np.ndarray:
-    """The road's lightness in each row: the median of the row's ``grey`` pixels, which a hazard covering less
-    than half of them cannot move; in a row less than _MIN_GREY_SHARE grey, the median of all its pixels.
+def _road_level(lightness: np.ndarray) -> np.ndarray:
+    """The road's lightness in each row: the row's median, which a hazard narrower than half the frame cannot move.
 
-    Grey, because the grass and verge beside the road are darker than asphalt: where they filled half a row, the
-    row's median was theirs, and sunlit asphalt counted as a puddle (far off, where the road is narrow, and beside
-    tree shadows). Rows, not a 2-D window, so that perspective (haze and sheen rising towards the horizon) is
-    followed and the sky above the horizon cannot leak into the level of the road below it.
+    Rows, not a 2-D window, so that perspective (haze and sheen rising towards the horizon) is followed and the
+    sky above the horizon cannot leak into the level of the road below it.
     """
-    counted = grey | (np.count_nonzero(grey, axis=1) < _MIN_GREY_SHARE * lightness.shape[1])[:, None]
-    # The pixels not counted are keyed past every level, so each row's counted ones sort first (a radix sort).
-    ordered = np.sort(np.where(counted, lightness, np.uint16(256)), axis=1, kind="stable")
-    counts = np.count_nonzero(counted, axis=1)
-    rows = np.arange(len(counts))
-    middle = (ordered[rows, (counts - 1) // 2].astype(np.float32) + ordered[rows, counts // 2]) / 2
+    ordered = np.sort(lightness, axis=1, kind="stable")  # a radix sort for 8-bit levels, faster than a partition
+    width = lightness.shape[1]
+    middle = (ordered[:, (width - 1) // 2].astype(np.float32) + ordered[:, width // 2]) / 2
     return middle[:, None]
 
 

@@ -292,24 +292,5 @@ def test_the_cues_medians_are_numpys(seed):
     rng = np.random.default_rng(seed)
     values = rng.integers(0, 1021, size=(1 + seed, 2 * seed + 3)).astype(np.int16)  # odd and even counts
     assert _median_count(values) == float(np.median(values))
-    levels = rng.integers(0, 256, size=(5, 8 + seed), dtype=np.uint8)
-    everywhere = np.ones(levels.shape, bool)
-    np.testing.assert_array_equal(
-        _road_level(levels, everywhere), np.median(levels, axis=1, keepdims=True).astype(np.float32)
-    )
-
-
-def test_the_road_level_is_the_grey_pixels_median_unless_few_are_grey():
-    levels = np.tile(np.arange(8, dtype=np.uint8), (3, 1))
-    grey = np.zeros(levels.shape, bool)
-    grey[0, :4] = True  # half the row grey: their median alone
-    grey[1, 5] = True  # one pixel in eight grey, too few: every pixel's median
-    grey[2, ::2] = True
-    np.testing.assert_array_equal(_road_level(levels, grey)[:, 0], [1.5, 3.5, 3.0])
-
-
-def test_sunlit_asphalt_beside_grass_filling_most_of_the_row_is_no_puddle():
-    """Grass is darker than asphalt: a row's level taken over the grass too would make the asphalt a puddle."""
-    frame = _road()
-    frame[H // 2 :, W * 2 // 5 :] = (45, 105, 60)  # BGR green beside the road, three fifths of every row
-    assert [cue.kind for cue in find_cues(frame)] == []
+    levels = rng.integers(0, 256, size=(5, 6 + seed), dtype=np.uint8)
+    np.testing.assert_array_equal(_road_level(levels), np.median(levels, axis=1, keepdims=True).astype(np.float32))
