@@ -205,6 +205,11 @@ class Route:
         x, y = self.road.to_world(ahead, self.goal_offset)
         return float(x), float(y)
 
+    def ends_trial(self, state: BikeState) -> bool:
+        """Whether the trial ends in ``state``: at the goal, or across the road at its distance (GOAL_RADIUS_M)."""
+        at_goal = math.hypot(state.x - self.goal[0], state.y - self.goal[1]) <= GOAL_RADIUS_M
+        return at_goal or self.road.arc_length(state.x, state.y) >= self.goal_s
+
 
 def plan_body(
     state: BikeState,
@@ -346,8 +351,7 @@ class ClosedLoop:
                     state.v * yaw_rate,
                 )
             )
-            at_goal = math.hypot(state.x - environment.goal[0], state.y - environment.goal[1]) <= GOAL_RADIUS_M
-            if at_goal or environment.road.arc_length(state.x, state.y) >= route.goal_s:
+            if route.ends_trial(state):
                 break
         wall = time.perf_counter() - started
         columns = list(zip(*rows))
