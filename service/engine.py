@@ -13,7 +13,15 @@ import cv2
 import numpy as np
 import torch
 
-from service.backends.base import DepthEstimator, MetricDepth, Reasoner, Reasoning, RemoteReasoner, Segmenter
+from service.backends.base import (
+    DepthEstimator,
+    MetricDepth,
+    Reasoner,
+    Reasoning,
+    RemoteReasoner,
+    Segment,
+    Segmenter,
+)
 from service.backends.classical import ClassicalSegmenter
 from service.backends.heuristic import HeuristicReasoner
 from service.backends.road_surface import off_road_mask
@@ -89,6 +97,8 @@ class RiskmapJob:
     intrinsics: Intrinsics | None
     also_look_for: Sequence[str] = ()
     """Labels segmented beside ``hazards``, with no contextual risk; never reported unlocalized."""
+    segments: Sequence[Segment] | None = None
+    """The client's own masks, one per hazard in ``hazards``' order: the segmenter is skipped."""
 
 
 @dataclass(frozen=True)
@@ -183,14 +193,23 @@ class DeviceEngine:
         ratio = 0.0 if mask is None else float(mask.mean())
         return mask, OffRoad(mask is not None, ratio, job.weights.off_road_cost)
 
-    def _riskmap(self, job: RiskmapJob) -> RiskmapOutcome:
-        height, width = job.frame.shape[:2]
+    def _segments(self, job: RiskmapJob, depth: MetricDepth | None) -> tuple[list[Segment], list[float]]:
+        """The non-empty segments to fuse and each one's contextual risk: the client's own masks with their
+        hazards' risks, or the segmenter's for the hazards' labels and ``also_look_for``, priced by label."""
+        if job.segments is not None:
+            pairs = [(segment, hazard.risk) for segment, hazard in zip(job.segments, job.hazards) if segment.mask.any()]
+            return [segment for segment, _ in pairs], [risk for _, risk in pairs]
         risk_by_label = {hazard.label.lower(): hazard.risk for hazard in job.hazards}
-        depth, depth_status = self._metric_depth(job)
         named = {hazard.label.lower() for hazard in job.hazards}
         labels = [hazard.label for hazard in job.hazards] + [x for x in job.also_look_for if x.lower() not in named]
         # A segmenter may answer a label it found nothing for with an empty mask: that label is unlocalized.
         segments = [s for s in self.segmenter.segment(job.frame, labels, depth) if s.mask.any()]
+        return segments, [risk_by_label.get(segment.label.lower(), 0.0) for segment in segments]
+
+    def _riskmap(self, job: RiskmapJob) -> RiskmapOutcome:
+        height, width = job.frame.shape[:2]
+        depth, depth_status = self._metric_depth(job)
+        segments, risks = self._segments(job, depth)
         found = {segment.label.lower() for segment in segments}
         masks = [segment.mask for segment in segments]
         if depth is None:
@@ -203,12 +222,12 @@ class DeviceEngine:
             Hazard(
                 segment.label,
                 segment.mask,
-                risk_by_label.get(segment.label.lower(), 0.0),
+                risk,
                 min(max(segment.confidence, 0.0), 1.0),
                 estimate.depth_m,
                 _ground_scale(depth, segment.mask),
             )
-            for segment, estimate in zip(segments, estimates)
+            for segment, risk, estimate in zip(segments, risks, estimates)
         ]
         off_road, road = self._off_road(job)
         fused = fuse_risk_map(hazards, height, width, job.weights, device=self.device, off_road=off_road)

@@ -19,6 +19,7 @@ _STATUS = {
     "truncated_image": 400,
     "empty_image": 400,
     "bad_depth": 400,
+    "bad_segments": 400,
     "too_many_pixels": 413,
     "unsupported_image_format": 415,
 }
@@ -42,6 +43,10 @@ _OTHER_FORMATS = (
     (b"\xff\x4f\xff\x51", 0, "JPEG 2000"),
 )
 
+SEGMENTS_ENCODING = (
+    "a single-channel 8- or 16-bit PNG of the frame's size, each pixel the id of the hazard it shows (0 = none), "
+    "the ids given by the hazards field"
+)
 DEPTH_ENCODING = (
     "a single-channel 16-bit PNG or 16-bit binary PGM (P5, maxval 65535) of z-depth along the optical axis in "
     "millimetres, 0 = missing"
@@ -224,6 +229,17 @@ def decode_depth(data: bytes, field: str, max_pixels: int) -> np.ndarray:
         if not _gray16(millimetres):
             raise ImageError("bad_depth", field, f"got {_describe(info, millimetres)}; depth must be {DEPTH_ENCODING}")
     return millimetres.astype(np.float32) / np.float32(1000.0)
+
+
+def decode_segments(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+    """A label-image upload (``SEGMENTS_ENCODING``) as (H, W) uint16 hazard ids."""
+    info = probe_image(data, field)
+    if info.format != "png":
+        raise ImageError("bad_segments", field, f"got a {info.format.upper()}; segments must be {SEGMENTS_ENCODING}")
+    _, labels = _decode(data, field, max_pixels, cv2.IMREAD_UNCHANGED)
+    if labels.ndim != 2 or labels.dtype not in (np.uint8, np.uint16):
+        raise ImageError("bad_segments", field, f"got {_describe(info, labels)}; segments must be {SEGMENTS_ENCODING}")
+    return labels.astype(np.uint16, copy=False)
 
 
 def _decode_pgm16(data: bytes, field: str, max_pixels: int) -> np.ndarray:

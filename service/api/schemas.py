@@ -39,6 +39,12 @@ class HazardIn(StrictModel):
     label: str = Field(min_length=1, max_length=80)
     risk: FiniteFloat = Field(ge=0.0, le=1.0, description="Contextual risk c_vlm in [0, 1].")
     reasoning: str = Field("", max_length=4000)
+    id: int | None = Field(
+        None, ge=1, le=65535, description="/riskmap with segments: the label id of this hazard's pixels there."
+    )
+    confidence: FiniteFloat | None = Field(
+        None, ge=0.0, le=1.0, description="/riskmap with segments: the detection confidence p_i (default 1)."
+    )
 
 
 class Hazard(ResponseModel):

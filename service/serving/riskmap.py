@@ -8,7 +8,7 @@ from typing import Literal
 
 import numpy as np
 
-from service.backends.base import ReasonedHazard
+from service.backends.base import ReasonedHazard, Segment
 from service.cache.riskmaps import StoredRiskMap
 from service.core.camera import Intrinsics
 from service.core.fusion import FusionWeights
@@ -55,6 +55,8 @@ class RiskmapInput:
     given: Sequence[ReasonedHazard] | None
     """Hazards from the request (an earlier /reason answer): the reasoner is skipped."""
     mode: Mode
+    segments: Sequence[Segment] | None = None
+    """The client's own masks, one per given hazard in its order: the segmenter is skipped."""
 
 
 def _vocabulary(why: str) -> list[ReasonedHazard]:
@@ -91,6 +93,7 @@ async def build_riskmap(services: Services, request: RiskmapInput, deadline: Dea
         intrinsics=request.intrinsics,
         # Hazards given in the request are exactly what the client asked to map; a reasoner's are a floor.
         also_look_for=DEFAULT_VOCABULARY if summary.source == "reasoner" else (),
+        segments=request.segments,
     )
     outcome: RiskmapOutcome = await services.pool.submit("riskmap", job, deadline.remaining())
     meta = {

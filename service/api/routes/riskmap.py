@@ -28,14 +28,24 @@ from service.api.schemas import (
     json_response,
 )
 from service.backends import road_surface
-from service.backends.base import ReasonedHazard
+from service.backends.base import ReasonedHazard, Segment
 from service.core.camera import Intrinsics
-from service.imaging import DEPTH_ENCODING, decode_depth, decode_image, encode_png16, heat_overlay
+from service.imaging import (
+    DEPTH_ENCODING,
+    SEGMENTS_ENCODING,
+    decode_depth,
+    decode_image,
+    decode_segments,
+    encode_png16,
+    heat_overlay,
+)
 from service.serving.riskmap import RiskmapAnswer, RiskmapInput, build_riskmap
 
 router = APIRouter(tags=["riskmap"])
 
-FIELDS = frozenset({"image", "speed", "lean", "scene_id", "depth", "fx", "fy", "cx", "cy", "hazards", "mode", "png"})
+FIELDS = frozenset(
+    {"image", "speed", "lean", "scene_id", "depth", "fx", "fy", "cx", "cy", "hazards", "mode", "png", "segments"}
+)
 MAX_HAZARDS = 32
 _HAZARDS = TypeAdapter(list[HazardIn])
 
@@ -43,11 +53,22 @@ DepthFile = Annotated[
     UploadFile | None,
     File(description=f"Metric depth of the frame: {DEPTH_ENCODING}. Needs fx, fy, cx, cy."),
 ]
+SegmentsFile = Annotated[
+    UploadFile | None,
+    File(
+        description=f"Bring-your-own segmentation: {SEGMENTS_ENCODING}. Each hazard then carries its id (and "
+        "optionally its confidence); the service's segmenter is skipped, and the map fuses these masks."
+    ),
+]
 Focal = Annotated[FiniteFloat | None, Form(gt=0.0, description="Intrinsics in pixels; all four or none.")]
 Principal = Annotated[FiniteFloat | None, Form(description="Intrinsics in pixels; all four or none.")]
 HazardsField = Annotated[
     str | None,
-    Form(description="JSON list of hazards as /reason answers them ([{label, risk, reasoning}]): skips the reasoner."),
+    Form(
+        description="JSON list of hazards as /reason answers them ([{label, risk, reasoning}]): skips the reasoner. "
+        "With segments, each also has its label id there and optionally its confidence: [{label, risk, id, "
+        "confidence?}]."
+    ),
 ]
 ModeField = Annotated[Literal["full", "no-vlm"], Form(description="no-vlm: the paper's ablation, α_vlm = 0.")]
 PngField = Annotated[
@@ -61,7 +82,7 @@ PngField = Annotated[
 PNG_RESPONSE = {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}}
 
 
-def _parse_hazards(text: str | None) -> list[ReasonedHazard] | None:
+def _parse_hazards(text: str | None) -> list[HazardIn] | None:
     if text is None:
         return None
     try:
@@ -74,7 +95,43 @@ def _parse_hazards(text: str | None) -> list[ReasonedHazard] | None:
         ) from None
     if len(hazards) > MAX_HAZARDS:
         raise ApiError(422, "too_many_hazards", f"at most {MAX_HAZARDS} hazards", "hazards")
+    return hazards
+
+
+def _reasoned(hazards: list[HazardIn] | None, with_segments: bool) -> list[ReasonedHazard] | None:
+    if hazards is None:
+        return None
+    if not with_segments:
+        tagged = next((index for index, h in enumerate(hazards) if h.id is not None or h.confidence is not None), None)
+        if tagged is not None:
+            message = f"hazards[{tagged}]: id and confidence name pixels of a segments upload, and none was sent"
+            raise ApiError(422, "invalid_hazards", message, "hazards")
     return [ReasonedHazard(h.label, h.risk, h.reasoning) for h in hazards]
+
+
+def _segments(labels: np.ndarray, hazards: list[HazardIn] | None, frame_shape: tuple[int, ...]) -> list[Segment]:
+    """One segment per hazard, its mask the pixels of its id; every id in the label image must be named."""
+    if hazards is None:
+        message = "segments need the hazards field, naming each label id: [{label, risk, id, confidence?}]"
+        raise ApiError(422, "missing_hazards", message, "hazards")
+    if labels.shape != frame_shape[:2]:
+        message = f"segments is {labels.shape[1]}x{labels.shape[0]} but the image is {frame_shape[1]}x{frame_shape[0]}"
+        raise ApiError(400, "bad_segments", message, "segments")
+    ids: dict[int, HazardIn] = {}
+    for index, hazard in enumerate(hazards):
+        if hazard.id is None:
+            raise ApiError(
+                422, "invalid_hazards", f"hazards[{index}]: with segments, every hazard needs an id", "hazards"
+            )
+        if hazard.id in ids:
+            raise ApiError(422, "invalid_hazards", f"hazards[{index}]: id {hazard.id} is given twice", "hazards")
+        ids[hazard.id] = hazard
+    present = np.flatnonzero(np.bincount(labels.ravel(), minlength=1))
+    unknown = [int(i) for i in present if i != 0 and int(i) not in ids]
+    if unknown:
+        message = f"segments has label id(s) {unknown[:8]} that no hazard names (0 is no hazard)"
+        raise ApiError(422, "unknown_segment_ids", message, "segments")
+    return [Segment(h.label, labels == h.id, 1.0 if h.confidence is None else h.confidence) for h in hazards]
 
 
 def _intrinsics(fx: float | None, fy: float | None, cx: float | None, cy: float | None) -> Intrinsics | None:
@@ -163,6 +220,7 @@ async def post_riskmap(
     hazards: HazardsField = None,
     mode: ModeField = "full",
     png: PngField = True,
+    segments: SegmentsFile = None,
 ) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
@@ -183,14 +241,21 @@ async def post_riskmap(
                 f"{frame.shape[1]}x{frame.shape[0]}",
                 "depth",
             )
-    given = _parse_hazards(hazards)
-    request_input = RiskmapInput(data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode)
+    parsed = _parse_hazards(hazards)
+    given = _reasoned(parsed, segments is not None)
+    masks = None
+    if segments is not None:
+        masks = _segments(
+            decode_segments(await segments.read(), "segments", settings.max_image_pixels), parsed, frame.shape
+        )
+    request_input = RiskmapInput(data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode, masks)
     answer = await build_riskmap(services, request_input, deadline)
     if "image/png" in request.headers.get("accept", ""):
         raw = encode_png16(answer.outcome.cost, answer.outcome.max_cost)
         headers = {"X-Riskmap-Id": answer.riskmap_id, "X-Max-Cost": repr(answer.outcome.max_cost)}
         return Response(raw, media_type="image/png", headers=headers)
-    return json_response(_response(answer, services.segmenter_name, png, started))
+    segmenter = services.segmenter_name if masks is None else "request"
+    return json_response(_response(answer, segmenter, png, started))
 
 
 @router.get(
