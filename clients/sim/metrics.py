@@ -2,10 +2,9 @@
 clearance, goal reached and time to goal, peak lean and lateral acceleration, and the control rate achieved;
 and, beyond the paper, how far the body left the asphalt (success as the paper defines it ignores the road).
 
-Hazards are read through six attributes only (``kind, x, y, semi_x, semi_y, yaw``): each is an ellipse with
-half-axes ``semi_x, semi_y`` in its own frame, rotated by ``yaw`` about its centre ``(x, y)``. Every kind is an
-obstacle, signs included: the rider must keep the whole bike off potholes, puddles, gravel, cones and signs
-alike, so ``kind`` does not change the scoring.
+Hazards are the world's (``clients.sim.world.Hazard``): an ellipse, or an irregular outline, rotated by ``yaw``
+about its centre ``(x, y)``. Every kind is an obstacle, signs included: the rider must keep the whole bike off
+potholes, puddles, gravel, cones and signs alike, so ``kind`` does not change the scoring.
 """
 
 from __future__ import annotations
@@ -14,11 +13,10 @@ import math
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-from clients.sim.world import Road
+from clients.sim.world import Hazard, Road
 from service.core.dynamics import BikeParams
 
 GRID_M = 0.1
@@ -27,23 +25,6 @@ ELLIPSE_ARC_M = 0.01
 """Largest arc between samples of a hazard's boundary for clearance (≤ 5 mm overestimate at a rectangle corner)."""
 
 Values = np.ndarray | float
-
-
-class Hazard(Protocol):
-    """The attributes of a world hazard the metrics rely on."""
-
-    @property
-    def kind(self) -> str: ...
-    @property
-    def x(self) -> float: ...
-    @property
-    def y(self) -> float: ...
-    @property
-    def semi_x(self) -> float: ...
-    @property
-    def semi_y(self) -> float: ...
-    @property
-    def yaw(self) -> float: ...
 
 
 @dataclass
@@ -82,6 +63,8 @@ class TrialMetrics:
     control_hz: float
     off_road_m: float = math.nan
     """How far the footprint's corners went past the asphalt's edges at worst, 0 if never; NaN without a road."""
+    first_contact_t_s: tuple[float | None, ...] = ()
+    """Per hazard: when the footprint first touched it (None: never)."""
 
 
 def _into_frame(px: Values, py: Values, ox: Values, oy: Values, yaw: Values) -> tuple[np.ndarray, np.ndarray]:
@@ -114,8 +97,7 @@ def _contacts(
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     px = x[:, None] + c * grid[0] - s * grid[1]
     py = y[:, None] + s * grid[0] + c * grid[1]
-    u, w = _into_frame(px, py, hazard.x, hazard.y, hazard.yaw)
-    inside = ((u / hazard.semi_x) ** 2 + (w / hazard.semi_y) ** 2 <= 1.0).any(axis=1)
+    inside = (hazard.radius2(px, py) <= 1.0).any(axis=1)
     cu, cw = _into_frame(hazard.x, hazard.y, x, y, yaw)
     return inside | (_box_distance(cu, cw, bike) == 0.0)
 
@@ -124,11 +106,8 @@ def _gap(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, hazard: Hazard, bike: Bi
     """Per step: distance from the footprint rectangle to the hazard's boundary. The boundary is sampled every
     ``ELLIPSE_ARC_M`` and each sample's distance to the rectangle is exact (a box distance in the body frame);
     0 where a sample lies on or in the rectangle. Containment is not seen here: ``_contacts`` covers it."""
-    samples = math.ceil(2 * math.pi * max(hazard.semi_x, hazard.semi_y) / ELLIPSE_ARC_M)
-    angle = np.linspace(0.0, 2 * math.pi, max(samples, 64), endpoint=False)
-    ex, ey = hazard.semi_x * np.cos(angle), hazard.semi_y * np.sin(angle)
-    c, s = math.cos(hazard.yaw), math.sin(hazard.yaw)
-    wx, wy = hazard.x + c * ex - s * ey, hazard.y + s * ex + c * ey
+    samples = math.ceil(2 * math.pi * hazard.reach_m / ELLIPSE_ARC_M)
+    wx, wy = hazard.boundary(max(samples, 64))
     u, w = _into_frame(wx[None, :], wy[None, :], x[:, None], y[:, None], yaw[:, None])
     return _box_distance(u, w, bike).min(axis=1)
 
@@ -149,9 +128,11 @@ def trial_metrics(record: TrialRecord, bike: BikeParams) -> TrialMetrics:
     grid = _footprint_points(bike)
     exposure = clearance = math.inf
     success = True
+    first_contact: list[float | None] = []
     for hazard in record.hazards:
         contact = _contacts(x, y, yaw, hazard, grid, bike)
         success = success and not contact.any()
+        first_contact.append(float(record.t[int(np.argmax(contact))]) if contact.any() else None)
         gap = np.where(contact, 0.0, _gap(x, y, yaw, hazard, bike))
         clearance = min(clearance, float(gap.min(initial=math.inf)))
         exposure = min(exposure, float(np.hypot(x - hazard.x, y - hazard.y).min(initial=math.inf)))
@@ -166,6 +147,7 @@ def trial_metrics(record: TrialRecord, bike: BikeParams) -> TrialMetrics:
         max_lateral_accel_mps2=float(np.abs(np.asarray(record.lateral_accel, dtype=float)).max(initial=0.0)),
         control_hz=record.steps / record.wall_time_s if record.wall_time_s > 0 else math.nan,
         off_road_m=math.nan if record.road is None else _off_road(x, y, yaw, record.road, bike),
+        first_contact_t_s=tuple(first_contact),
     )
 
 

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from clients.sim.world import VERTICAL_KINDS, Hazard, Road, World
+from clients.sim.world import VERTICAL_KINDS, Distractor, Hazard, Road, World, outline_scale
 from service.core.camera import CameraMount, Extrinsics, Intrinsics, extrinsics_from_mount, project_points
 
 FAR_M = 250.0
@@ -64,8 +64,9 @@ class CameraPose:
 class Frame:
     image: np.ndarray
     """(H, W, 3) uint8 BGR."""
-    depth: np.ndarray
-    """(H, W) float32 metric z-depth along the optical axis; 0 where the ray meets nothing (sky)."""
+    depth: np.ndarray | None
+    """(H, W) float32 metric z-depth along the optical axis; 0 where the ray meets nothing (sky), or where a
+    depth sensor model (clients/sim/sensors.py) finds none; None where the bike has no depth sensor."""
     instances: np.ndarray
     """(H, W) int16: 0 for no hazard, i + 1 where the pixel sees ``world.hazards[i]``."""
     extrinsics: Extrinsics
@@ -73,6 +74,9 @@ class Frame:
     off_road: np.ndarray | None = None
     """(H, W) bool: the pixels that see the ground beyond the asphalt's edges (shoulder, verge); None where the
     world does not say."""
+    marks: np.ndarray | None = None
+    """(H, W) int16: 0, or j + 1 where the pixel sees ``world.distractors[j]`` and no hazard; None where the world
+    does not say."""
 
     @property
     def camera(self) -> CameraPose:
@@ -219,6 +223,16 @@ class Renderer:
         band_colour = colour[:, top:]
         gx, gy, band_off_road, light = self._ground(world.road, appearance, center, band_rays, band_depth, band_colour)
         instances = np.zeros(depth.shape, dtype=np.int16)
+        marks = np.zeros(depth.shape, dtype=np.int16)
+        mark_windows = self._windows(world.distractors, extrinsics) if world.distractors else []
+        in_view = [
+            (index + 1, mark, self._band_window(window, top))
+            for index, (mark, window) in enumerate(zip(world.distractors, mark_windows))
+            if window is not None
+        ]
+        for number, mark, window in in_view:
+            if mark.kind != "shadow":
+                _paint_mark(mark, gx, gy, band_depth, window, band_colour, marks[top:], number)
         windows = self._windows(world.hazards, extrinsics) if world.hazards else []
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
             if window is not None and hazard.kind not in VERTICAL_KINDS:
@@ -226,6 +240,9 @@ class Renderer:
                 _SurfaceWindow(hazard, appearance, center, band_rays, gx, gy, band_depth, band_window).paint(
                     band_colour, instances[top:], index + 1
                 )
+        for number, mark, window in in_view:  # hard shadows fall across the hazards too
+            if mark.kind == "shadow":
+                _paint_mark(mark, gx, gy, band_depth, window, light, marks[top:], number)
         band_colour *= light
         self._paint_sky(colour, rays[2], depth, top)
         for index, (hazard, window) in enumerate(zip(world.hazards, windows)):
@@ -240,7 +257,8 @@ class Renderer:
             image = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
         off_road = np.zeros(depth.shape, dtype=bool)
         off_road[top:] = band_off_road & (band_depth > 0)  # with the depth cones and signs have set
-        return Frame(image, depth, instances, extrinsics, self.intrinsics, off_road)
+        marks[instances > 0] = 0  # a hazard over a mark, or a cone in front of it, is the hazard
+        return Frame(image, depth, instances, extrinsics, self.intrinsics, off_road, marks)
 
     def camera(self, x: float, y: float, yaw: float, lean: float = 0.0) -> CameraPose:
         """The camera of a bike at ``(x, y, yaw)`` leaned by ``lean``, without drawing its frame."""
@@ -366,13 +384,15 @@ class Renderer:
             self._scaled_noise = (sigma, sigma * self._noise)
         return self._scaled_noise[1]
 
-    def _windows(self, hazards: tuple[Hazard, ...], extrinsics: Extrinsics) -> list[tuple[slice, slice] | None]:
-        """Per hazard, the pixel rectangle that can see it: its bounding box projected, the whole frame when
-        part of the box is behind the camera, or None when all of it is (the hazards the bike has passed)."""
+    def _windows(
+        self, hazards: tuple[Hazard, ...] | tuple[Distractor, ...], extrinsics: Extrinsics
+    ) -> list[tuple[slice, slice] | None]:
+        """Per hazard (or distractor), the pixel rectangle that can see it: its bounding box projected, the whole
+        frame when part of the box is behind the camera, or None when all of it is (the hazards the bike has passed)."""
         corners = [
             [hazard.x + dx, hazard.y + dy, z]
             for hazard in hazards
-            for reach in (1.3 * max(hazard.semi_x, hazard.semi_y),)
+            for reach in (1.3 * hazard.reach_m,)
             for dx in (-reach, reach)
             for dy in (-reach, reach)
             for z in (-hazard.depth_m, hazard.height_m)
@@ -485,7 +505,7 @@ class _SurfaceWindow:
         patch = colour[(slice(None), *window)]
         local_tone = patch.mean(axis=0)
         if hazard.kind == "pothole":
-            patch *= np.where((depth > 0) & (radius2 >= 1.0) & (radius2 < 1.3), _RIM_BRIGHTNESS, 1.0)
+            patch *= np.where((depth > 0) & (radius2 >= 1.0) & (radius2 < 1.0 + hazard.rim), _RIM_BRIGHTNESS, 1.0)
         if hazard.kind == "pothole" and not hazard.water_filled and hazard.depth_m > 0:
             bottom = self._bowl_hit(inside)
             depth[inside] = bottom
@@ -503,19 +523,85 @@ class _SurfaceWindow:
 
     def _bowl_hit(self, inside: np.ndarray) -> np.ndarray:
         """Ray parameters where rays entering the bowl meet its surface z = -D·(1 - q(x, y)), q the elliptic
-        radius²: along the ray q is quadratic and z linear, so the hit is the larger root of a quadratic."""
+        radius²: along the ray q is quadratic and z linear, so the hit is the larger root of a quadratic. An
+        irregular outline scales the ellipse by its angle's factor, which changes little along one ray inside the
+        bowl: the quadratic is solved with the factor at the ground point, then twice more at the hit found."""
         hazard = self.hazard
         rx, ry, rz = (self.rays[axis][self.window][inside].astype(np.float64) for axis in range(3))
         c, s = math.cos(hazard.yaw), math.sin(hazard.yaw)
         ox, oy = float(self.center[0]) - hazard.x, float(self.center[1]) - hazard.y
-        u0, v0 = (c * ox + s * oy) / hazard.semi_x, (-s * ox + c * oy) / hazard.semi_y
-        du, dv = (c * rx + s * ry) / hazard.semi_x, (-s * rx + c * ry) / hazard.semi_y
-        bowl = hazard.depth_m
-        a = bowl * (du * du + dv * dv)
-        b = bowl * 2.0 * (u0 * du + v0 * dv) - rz
-        constant = -(float(self.center[2]) + bowl * (1.0 - u0 * u0 - v0 * v0))
-        root = np.sqrt(np.maximum(b * b - 4.0 * a * constant, 0.0))
-        return ((-b + root) / (2.0 * a)).astype(np.float32)
+        origin_u, origin_v = c * ox + s * oy, -s * ox + c * oy
+        ray_u, ray_v = c * rx + s * ry, -s * rx + c * ry
+        hit = self.depth[self.window][inside].astype(np.float64)  # the ground point, where the ray enters
+        for _ in range(3 if hazard.outline else 1):
+            u, v = origin_u + hit * ray_u, origin_v + hit * ray_v
+            scale = outline_scale(hazard.outline, np.arctan2(v / hazard.semi_y, u / hazard.semi_x))
+            semi_x, semi_y = hazard.semi_x * scale, hazard.semi_y * scale
+            u0, v0, du, dv = origin_u / semi_x, origin_v / semi_y, ray_u / semi_x, ray_v / semi_y
+            bowl = hazard.depth_m
+            a = bowl * (du * du + dv * dv)
+            b = bowl * 2.0 * (u0 * du + v0 * dv) - rz
+            constant = -(float(self.center[2]) + bowl * (1.0 - u0 * u0 - v0 * v0))
+            root = np.sqrt(np.maximum(b * b - 4.0 * a * constant, 0.0))
+            hit = (-b + root) / (2.0 * a)
+        return hit.astype(np.float32)
+
+
+_MARK_TONE = {"manhole": 0.55, "patch": 0.8, "tar-seam": 0.4, "oil-stain": 0.62, "tyre-marks": 0.68}
+"""A dark mark's brightness as a fraction of the asphalt under it."""
+_OIL_TINT = np.array([1.08, 0.95, 1.0], dtype=np.float32)
+_SHADOW_LIGHT = 0.5
+"""What a hard shadow leaves of the light."""
+
+
+def _mark_shape(mark: Distractor, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Where local points ``(u, v)`` lie on the mark: ellipses (manhole, oil stain), rectangles (patch, tar seam,
+    shadow), an arrow pointing along +u, three blocky letters along u, or two parallel tyre tracks."""
+    a, b = mark.semi_x, mark.semi_y
+    box = (np.abs(u) <= a) & (np.abs(v) <= b)
+    if mark.kind in ("manhole", "oil-stain"):
+        return (u / a) ** 2 + (v / b) ** 2 <= 1.0
+    if mark.kind == "arrow":
+        shaft = (u <= 0.3 * a) & (np.abs(v) <= 0.25 * b)
+        head = (u > 0.3 * a) & (np.abs(v) <= b * (a - u) / (0.7 * a))
+        return box & (shaft | head)
+    if mark.kind == "text":
+        cell = 2 * a / 3  # three letters, each a box with a middle bar (like a blocky "B")
+        along = np.mod(u + a, cell)
+        stroke = 0.15 * min(cell, 2 * b)
+        edge = (along < stroke) | (along > 0.8 * cell - stroke) & (along < 0.8 * cell)
+        bars = (np.abs(v) > b - stroke) | (np.abs(v) < stroke / 2)
+        return box & (along < 0.8 * cell) & (edge | bars)
+    if mark.kind == "tyre-marks":
+        return box & (np.abs(np.abs(v) - 0.65 * b) <= 0.2 * b)
+    return box
+
+
+def _paint_mark(
+    mark: Distractor,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    depth: np.ndarray,
+    window: tuple[slice, slice],
+    out: np.ndarray,
+    marks: np.ndarray,
+    index: int,
+) -> None:
+    """Draw a distractor inside the window: a hard shadow dims ``out``, the light; any other mark recolours
+    ``out``, the unlit (3, H, W) colour (paint white, the others a darker tone of the asphalt)."""
+    u, v = mark.local(gx[window], gy[window])
+    on = _mark_shape(mark, u, v) & (depth[window] > 0)
+    if mark.kind == "shadow":
+        out[window][on] *= _SHADOW_LIGHT
+    else:
+        patch = out[(slice(None), *window)]
+        if mark.kind in ("arrow", "text"):
+            patch[:, on] = _PAINT[:, None] * 0.95
+        elif mark.kind == "oil-stain":
+            patch[:, on] *= _MARK_TONE["oil-stain"] * _OIL_TINT[:, None]
+        else:
+            patch[:, on] *= _MARK_TONE[mark.kind]
+    marks[window][on] = index
 
 
 def _paint_vertical(

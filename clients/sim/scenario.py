@@ -12,7 +12,12 @@ Schema (every object rejects unknown fields; lengths in metres, speeds in m/s, a
   ``semi_x_m`` (half-length along the road), ``semi_y_m`` (half-width across it), ``yaw_rad`` (0, relative to
   the road's heading at ``s_m``), ``depth_m`` (0; potholes, the bowl's depth at its centre), ``water_filled``
   (false), ``height_m`` (0; cones and signs), ``jitter`` {``position_m`` (0): ± in s and offset, ``size_frac``
-  (0): ± fraction of both half-axes}.
+  (0): ± fraction of both half-axes}, ``outline`` ([]: an ellipse; else ``[[a_k, φ_k], …]`` for k = 2, 3, …, the
+  irregular outline of clients/sim/world.py), ``rim`` (0.3; potholes: the broken rim's reach past the outline, in
+  squared elliptic radius).
+* ``distractors`` ([]): marks that are no hazard and hard shadows, each ``kind`` ("manhole", "patch", "tar-seam",
+  "oil-stain", "arrow", "text", "tyre-marks", "shadow"), ``s_m``, ``offset_m``, ``semi_x_m``, ``semi_y_m``,
+  ``yaw_rad`` (0, relative to the road's heading).
 * ``trials`` (50), ``seed`` (0).
 * ``camera``: ``width`` (640), ``height`` (360), ``fov_deg`` (70, horizontal), ``height_m`` (1.2), ``pitch_deg``
   (7, down), ``forward_m`` (0).
@@ -33,7 +38,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from clients.sim.render import Appearance
-from clients.sim.world import Hazard, HazardKind, Road, World
+from clients.sim.world import VERTICAL_KINDS, Distractor, DistractorKind, Hazard, HazardKind, Road, World
 from service.core.camera import CameraMount, Intrinsics
 
 
@@ -80,17 +85,24 @@ class JitterSpec(_Strict):
     size_frac: float = Field(0.0, ge=0, lt=1)
 
 
-class HazardSpec(_Strict):
-    kind: HazardKind
+class _PlacedSpec(_Strict):
+    """Where something lies on the road, and its half-extents along and across its own heading."""
+
     s_m: float
     offset_m: float
     semi_x_m: float = Field(gt=0)
     semi_y_m: float = Field(gt=0)
     yaw_rad: float = 0.0
+
+
+class HazardSpec(_PlacedSpec):
+    kind: HazardKind
     depth_m: float = Field(0.0, ge=0)
     water_filled: bool = False
     height_m: float = Field(0.0, ge=0)
     jitter: JitterSpec = JitterSpec()
+    outline: list[tuple[float, float]] = Field(default=[], max_length=8)
+    rim: float = Field(0.3, ge=0, le=1)
 
     @model_validator(mode="after")
     def _consistent(self) -> HazardSpec:
@@ -98,7 +110,20 @@ class HazardSpec(_Strict):
             raise ValueError(f"a {self.kind} needs height_m > 0")
         if self.water_filled and self.kind != "pothole":
             raise ValueError("only a pothole can be water_filled")
+        if self.outline and self.kind in VERTICAL_KINDS:
+            raise ValueError(f"a {self.kind} has no irregular outline")
+        if sum(abs(amplitude) for amplitude, _ in self.outline) >= 0.6:
+            raise ValueError("the outline's amplitudes must add up to less than 0.6, so that it stays one shape")
         return self
+
+
+class DistractorSpec(_PlacedSpec):
+    kind: DistractorKind
+
+    def distractor(self, road: Road) -> Distractor:
+        x, y = road.to_world(self.s_m, self.offset_m)
+        heading = float(road.centerline(self.s_m)[2])
+        return Distractor(self.kind, float(x), float(y), self.semi_x_m, self.semi_y_m, heading + self.yaw_rad)
 
 
 class CameraSpec(_Strict):
@@ -130,6 +155,7 @@ class Scenario(_Strict):
     ego: EgoSpec
     goal: GoalSpec
     hazards: list[HazardSpec] = []
+    distractors: list[DistractorSpec] = []
     trials: int = Field(50, ge=1)
     seed: int = 0
     camera: CameraSpec = CameraSpec()
@@ -154,7 +180,7 @@ class Scenario(_Strict):
         goal_x, goal_y = road.to_world(self.goal.s_m, self.goal.offset_m)
         camera = self.camera
         return Trial(
-            world=World(road, hazards),
+            world=World(road, hazards, tuple(spec.distractor(road) for spec in self.distractors)),
             start=(float(x), float(y), heading, float(speed)),
             goal=(float(goal_x), float(goal_y)),
             appearance=Appearance.sample(rng),
@@ -179,6 +205,8 @@ class Scenario(_Strict):
             depth_m=spec.depth_m,
             water_filled=spec.water_filled,
             height_m=spec.height_m,
+            outline=tuple(spec.outline),
+            rim=spec.rim,
         )
 
 

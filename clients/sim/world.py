@@ -4,18 +4,44 @@ Road coordinates: ``s`` is arc length along the reference line, the centre of la
 starting at the world origin heading +x; ``offset`` is the signed distance from that line, > 0 to the left. Lane 0
 spans ``offset`` in [-w/2, w/2] and lanes are numbered leftwards, so the road spans [-w/2, (lanes - 1/2)·w].
 Potholes are smooth bowls, ``depth(r) = depth_m·(1 - r²)`` with ``r`` the elliptic radius (1 on the rim).
+
+A hazard's outline is an ellipse, or an irregular one: the ellipse's radius at each angle scaled by a sum of
+harmonics ``1 + Σ a_k cos(k θ + φ_k)`` (``outline``), where ``θ`` is the angle in the frame in which the ellipse is a
+unit circle. Real potholes and stains are not ellipses. Distractors are marks on the road that are no hazard
+(manhole covers, patches, tar seams, oil stains, painted arrows and text, tyre marks) and hard shadows; they are
+drawn, never scored as hazards.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
 HazardKind = Literal["pothole", "puddle", "gravel", "cone", "sign"]
 VERTICAL_KINDS = ("cone", "sign")
 """Hazards that stand up from the road; the others lie on (or in) its surface."""
+DistractorKind = Literal["manhole", "patch", "tar-seam", "oil-stain", "arrow", "text", "tyre-marks", "shadow"]
+DISTRACTOR_KINDS: tuple[DistractorKind, ...] = get_args(DistractorKind)
+Harmonics = tuple[tuple[float, float], ...]
+"""``(a_k, φ_k)`` for k = 2, 3, …: an outline's radius scale is ``1 + Σ a_k cos(k θ + φ_k)``."""
+
+
+def to_local(x0: float, y0: float, yaw: float, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points in the frame centred at ``(x0, y0)`` with its x along ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = x - x0, y - y0
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def outline_scale(outline: Harmonics, theta: np.ndarray) -> np.ndarray:
+    """The outline's radius scale at normalized angles ``theta`` (1 everywhere for an ellipse)."""
+    scale = np.ones_like(theta)
+    for k, (amplitude, phase) in enumerate(outline, start=2):
+        scale += amplitude * np.cos(k * theta + phase)
+    return scale
 
 
 @dataclass(frozen=True)
@@ -113,17 +139,36 @@ class Hazard:
     """A pothole under water: it looks like a puddle, but the wheel still drops into it."""
     height_m: float = 0.0
     """Cones and signs: height above the road, metres."""
+    outline: Harmonics = ()
+    """Surface hazards: the irregular outline's harmonics (module docstring); () for an ellipse."""
+    rim: float = 0.3
+    """Potholes: how far the lighter broken rim reaches past the outline, in squared elliptic radius."""
 
     def local(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points in the hazard's own frame (centre at the origin, x along ``yaw``)."""
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        dx, dy = x - self.x, y - self.y
-        return c * dx + s * dy, -s * dx + c * dy
+        return to_local(self.x, self.y, self.yaw, x, y)
 
     def radius2(self, x: np.ndarray, y: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Squared elliptic radius of world points (1 on the outline grown by ``margin`` metres)."""
+        """Squared elliptic radius of world points (1 on the outline grown by ``margin`` metres; the irregular
+        outline's scale is applied to the ellipse before the margin)."""
         u, v = self.local(np.asarray(x), np.asarray(y))
-        return (u / (self.semi_x + margin)) ** 2 + (v / (self.semi_y + margin)) ** 2
+        if not self.outline:
+            return (u / (self.semi_x + margin)) ** 2 + (v / (self.semi_y + margin)) ** 2
+        scale = outline_scale(self.outline, np.arctan2(v / self.semi_y, u / self.semi_x))
+        return (u / (self.semi_x * scale + margin)) ** 2 + (v / (self.semi_y * scale + margin)) ** 2
+
+    def boundary(self, samples: int) -> tuple[np.ndarray, np.ndarray]:
+        """``samples`` world points evenly spaced in angle along the outline."""
+        theta = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
+        scale = outline_scale(self.outline, theta)
+        u, v = self.semi_x * scale * np.cos(theta), self.semi_y * scale * np.sin(theta)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return self.x + c * u - s * v, self.y + s * u + c * v
+
+    @property
+    def reach_m(self) -> float:
+        """The furthest the outline reaches from the centre."""
+        return max(self.semi_x, self.semi_y) * float(outline_scale(self.outline, np.linspace(0, 2 * np.pi, 64)).max())
 
     def contains(self, x: np.ndarray | float, y: np.ndarray | float, margin: float = 0.0) -> np.ndarray:
         """Whether points lie in the footprint grown by ``margin`` (its half-axes grown, a close stand-in for the
@@ -137,7 +182,39 @@ class Hazard:
         return self.depth_m * np.clip(1.0 - self.radius2(x, y), 0.0, None)
 
 
+def truth_label(hazard: Hazard) -> str:
+    """What a hazard is called: its kind, "traffic cone" for a cone, "roadwork sign" for a sign, and
+    "water-filled pothole" for a pothole under water (it looks like a puddle)."""
+    if hazard.kind == "pothole" and hazard.water_filled:
+        return "water-filled pothole"
+    return {"cone": "traffic cone", "sign": "roadwork sign"}.get(hazard.kind, hazard.kind)
+
+
+@dataclass(frozen=True)
+class Distractor:
+    """A mark on the road that is no hazard, or a hard shadow (``DistractorKind``): a shape of half-extents
+    ``semi_x`` (along ``yaw``) and ``semi_y`` centred at ``(x, y)``, flat on the road."""
+
+    kind: DistractorKind
+    x: float
+    y: float
+    semi_x: float
+    semi_y: float
+    yaw: float = 0.0
+    depth_m: float = 0.0
+    """Flat: for the renderer's view windows, which hazards share."""
+    height_m: float = 0.0
+
+    def local(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return to_local(self.x, self.y, self.yaw, x, y)
+
+    @property
+    def reach_m(self) -> float:
+        return math.hypot(self.semi_x, self.semi_y)
+
+
 @dataclass(frozen=True)
 class World:
     road: Road
     hazards: tuple[Hazard, ...] = ()
+    distractors: tuple[Distractor, ...] = ()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -12,6 +11,7 @@ import pytest
 from clients.sim.bike import BikeState, ProcessNoise, TruthBike
 from clients.sim.metrics import TrialMetrics, TrialRecord, aggregate, trial_metrics
 from clients.sim.rider import Rider
+from clients.sim.world import Hazard
 from service.core.dynamics import GRAVITY, BikeParams
 
 PARAMS = BikeParams()
@@ -136,17 +136,11 @@ def test_rider_tracking_noise_is_centred_on_the_command():
 # --- metrics ----------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class FakeHazard:
-    x: float
-    y: float
-    semi_x: float
-    semi_y: float
-    yaw: float = 0.0
-    kind: str = "pothole"
+def hazard_at(x: float, y: float, semi_x: float, semi_y: float, yaw: float = 0.0, kind: str = "pothole") -> Hazard:
+    return Hazard(kind, x, y, semi_x, semi_y, yaw)  # type: ignore[arg-type]
 
 
-def _record(lateral: float, hazards: list[FakeHazard], goal: tuple[float, float] = (30.0, 0.0)) -> TrialRecord:
+def _record(lateral: float, hazards: list[Hazard], goal: tuple[float, float] = (30.0, 0.0)) -> TrialRecord:
     """A straight run along x at ``y = lateral``, 10 m/s, logged every 0.05 m (t = x / 10)."""
     x = np.arange(401) * 0.05
     n = x.size
@@ -167,14 +161,14 @@ def _record(lateral: float, hazards: list[FakeHazard], goal: tuple[float, float]
 
 
 def test_a_path_straight_through_a_hazard_fails():
-    result = trial_metrics(_record(0.0, [FakeHazard(10.0, 0.0, 1.0, 0.5)]), PARAMS)
+    result = trial_metrics(_record(0.0, [hazard_at(10.0, 0.0, 1.0, 0.5)]), PARAMS)
     assert not result.success
     assert result.exposure_distance_m == pytest.approx(0.0, abs=1e-9)
     assert result.clearance_m == 0.0
 
 
 def test_a_path_two_metres_aside_succeeds_with_hand_computed_distances():
-    result = trial_metrics(_record(2.0, [FakeHazard(10.0, 0.0, 1.0, 0.5, kind="sign")]), PARAMS)
+    result = trial_metrics(_record(2.0, [hazard_at(10.0, 0.0, 1.0, 0.5, kind="sign")]), PARAMS)
     assert result.success
     assert result.exposure_distance_m == pytest.approx(2.0)
     # Footprint's near edge at y = 2 - 0.4, the ellipse's top at y = 0.5.
@@ -182,18 +176,18 @@ def test_a_path_two_metres_aside_succeeds_with_hand_computed_distances():
 
 
 def test_a_rotated_ellipse_is_tested_in_its_own_frame():
-    standing = FakeHazard(10.0, 0.0, 2.0, 0.3, yaw=math.pi / 2)  # long axis along world y: spans y in [-2, 2]
+    standing = hazard_at(10.0, 0.0, 2.0, 0.3, yaw=math.pi / 2)  # long axis along world y: spans y in [-2, 2]
     clear = trial_metrics(_record(2.5, [standing]), PARAMS)
     assert clear.success
     assert clear.clearance_m == pytest.approx(2.5 - PARAMS.width / 2 - 2.0, abs=1e-3)
     assert not trial_metrics(_record(2.3, [standing]), PARAMS).success
-    diagonal = FakeHazard(10.0, 0.0, 2.0, 0.3, yaw=math.pi / 4)  # reaches y = 1.43; its yaw-free twin only 0.3
+    diagonal = hazard_at(10.0, 0.0, 2.0, 0.3, yaw=math.pi / 4)  # reaches y = 1.43; its yaw-free twin only 0.3
     assert not trial_metrics(_record(1.5, [diagonal]), PARAMS).success
-    assert trial_metrics(_record(1.5, [FakeHazard(10.0, 0.0, 2.0, 0.3)]), PARAMS).success
+    assert trial_metrics(_record(1.5, [hazard_at(10.0, 0.0, 2.0, 0.3)]), PARAMS).success
 
 
 def test_the_body_footprint_catches_what_the_centre_line_misses():
-    hazard = FakeHazard(10.0, 0.55, 0.2, 0.2, kind="cone")  # spans y in [0.35, 0.75]; the body reaches 0.4
+    hazard = hazard_at(10.0, 0.55, 0.2, 0.2, kind="cone")  # spans y in [0.35, 0.75]; the body reaches 0.4
     result = trial_metrics(_record(0.0, [hazard]), PARAMS)
     assert not result.success
     assert result.clearance_m == 0.0
