@@ -18,7 +18,22 @@ if TYPE_CHECKING:
     from clients.sim.loop import LoopSettings
 
 
+_DEPTH_MODELS = ("ideal", "stereo", "stereo-automotive", "none")
+"""clients.sim.sensors.DEPTH_MODELS, spelled here so that the parser loads no simulator module."""
+
+
+def _depth_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--depth",
+        choices=_DEPTH_MODELS,
+        default="ideal",
+        help="the bike's depth sensor: ideal (exact, like CARLA's depth camera; the default), stereo (a ZED-2-like "
+        "pair), stereo-automotive (a 0.54 m rig), none (RGB only); see clients/sim/sensors.py",
+    )
+
+
 def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> None:
+    _depth_argument(parser)
     parser.add_argument(
         "--riskmap-every", type=int, default=1, help="a new risk map every K control steps (default: 1, every step)"
     )
@@ -69,7 +84,7 @@ def _loop_settings(args: argparse.Namespace) -> LoopSettings:
 
     if args.riskmap_every < 1:
         raise SystemExit("aras: --riskmap-every must be >= 1")
-    return LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential)
+    return LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential, depth=args.depth)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -84,7 +99,12 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, help="overrides ARAS_PORT")
     sim = commands.add_parser("sim", help="closed-loop trials of a scenario over HTTP (starts a service unless --url)")
     sim.add_argument("--scenario", required=True, help="a scenario JSON file (clients/sim/scenarios/ has some)")
-    sim.add_argument("--method", choices=["dwa", "no-vlm", "full"], default="full")
+    sim.add_argument(
+        "--method",
+        choices=["dwa", "no-vlm", "full", "oracle"],
+        default="full",
+        help="oracle: the full method fed the renderer's ground-truth masks (an upper bound, not a method)",
+    )
     sim.add_argument("--trials", type=int, help="default: the scenario's own count")
     sim.add_argument("--seed", type=int, help="default: the scenario's own seed")
     sim.add_argument(
@@ -107,6 +127,14 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         help="a running service (give several to spread the job slots over them); default: start --replicas",
     )
+    evaluation.add_argument(
+        "--benchmark",
+        action="store_true",
+        help="the held-out generated scenarios (seeds 10000-10199) x dwa, no-vlm, full and oracle: one table",
+    )
+    evaluation.add_argument(
+        "--count", type=_positive_int, default=200, help="--benchmark: the first N held-out scenarios (default: 200)"
+    )
     evaluation.add_argument("--out", default="eval-output", help="folder for results.json and the figures")
     evaluation.add_argument("--json", action="store_true", help="print one JSON object")
     _loop_arguments(evaluation, default_jobs=_EVAL_JOBS)
@@ -114,7 +142,14 @@ def _parser() -> argparse.ArgumentParser:
     perception.add_argument("--trials", type=int, default=5, help="per scenario, at most its own count (default: 5)")
     perception.add_argument("--scenarios", nargs="+", help="scenario JSON files; default: clients/sim/scenarios/")
     perception.add_argument("--out", help="also write perception.json to this folder")
+    _depth_argument(perception)
     perception.add_argument("--json", action="store_true", help="print one JSON object")
+    scenarios = commands.add_parser("scenarios", help="procedural scenario files")
+    scenario_commands = scenarios.add_subparsers(dest="scenarios_command", required=True)
+    generate = scenario_commands.add_parser("generate", help="write N passable random scenarios (seeds S..S+N-1)")
+    generate.add_argument("--count", type=_positive_int, required=True)
+    generate.add_argument("--seed", type=int, required=True, help="the first scenario's seed (tune below 10000)")
+    generate.add_argument("--out", required=True, help="folder to write generated-<seed>.json files to")
     carla = commands.add_parser("carla", help="the closed loop of aras sim with a CARLA server's cameras (extra carla)")
     carla.add_argument("--host", default="127.0.0.1", help="the CARLA server (default: 127.0.0.1)")
     carla.add_argument("--port", type=int, default=2000, help="its RPC port (default: 2000)")
@@ -194,6 +229,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             replicas=_replicas(args),
         )
         print_summary(report, args.json)
+        return 0
+    if args.command == "scenarios":
+        from pathlib import Path
+
+        from clients.sim.generate import generate_scenarios, write_scenarios
+
+        paths = write_scenarios(generate_scenarios(args.count, args.seed), Path(args.out))
+        print(f"wrote {len(paths)} scenarios to {args.out}")
+        return 0
+    if args.command == "eval" and args.benchmark:
+        from pathlib import Path
+
+        from clients.sim.benchmark import benchmark_table, run_benchmark
+
+        report = run_benchmark(
+            args.count,
+            trials=args.trials or 1,
+            urls=args.url,
+            settings=_loop_settings(args),
+            progress=not args.json,
+            jobs=args.jobs,
+            replicas=_replicas(args),
+        )
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"benchmark-{args.depth}.json").write_text(json.dumps(report, indent=2))
+        print(json.dumps(report) if args.json else benchmark_table(report))
         return 0
     if args.command == "eval":
         from pathlib import Path

@@ -45,7 +45,10 @@ def run_eval(
     cells = [(scenario, method, trials if trials is not None else scenario.trials) for _, scenario, method in pairs]
     with service_urls(urls, replicas) as bases:
         outcomes = drive_cells(bases, cells, jobs, settings, progress_label="aras eval" if progress else None)
-    entries = [sim_report(scenario, path, method, cell) for (path, scenario, method), cell in zip(pairs, outcomes)]
+    entries = [
+        sim_report(scenario, path, method, cell, settings.depth)
+        for (path, scenario, method), cell in zip(pairs, outcomes)
+    ]
     return {"entries": entries, "paper_table_i": PAPER_TABLE_I}
 
 

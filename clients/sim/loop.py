@@ -8,26 +8,47 @@ state. Ground truth (the hazards) is used only by the metrics, after the run.
 
 from __future__ import annotations
 
+import base64
+import dataclasses
+import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
+import cv2
 import numpy as np
 
+from clients.sim.attribution import SIGHTING_EVERY, Attribution, Sighting, attribute, map_coverage
 from clients.sim.bike import BikeState, TruthBike
 from clients.sim.connection import Pending, ServiceConnection, Uploads
 from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
 from clients.sim.render import CameraPose, Frame, Renderer
 from clients.sim.rider import Rider
 from clients.sim.scenario import Scenario, Trial
-from clients.sim.world import Hazard, Road
+from clients.sim.sensors import DepthModel, sensed_depth
+from clients.sim.world import Hazard, Road, truth_label
 from service.core.dynamics import BikeParams
 from service.imaging import encode_depth_pgm, encode_jpeg
 
-Method = Literal["dwa", "no-vlm", "full"]
+Method = Literal["dwa", "no-vlm", "full", "oracle"]
 METHODS: tuple[Method, ...] = ("dwa", "no-vlm", "full")
+"""The paper's three: plain DWA, the risk map without the contextual term, and the full method."""
+ALL_METHODS: tuple[Method, ...] = (*METHODS, "oracle")
+"""With the oracle: the full method given the renderer's ground-truth masks through /riskmap's ``segments``, in place
+of its own perception. Not a method a bike can run: the upper bound that tells perception failures from planning
+failures."""
+ORACLE_RISK = {
+    "pothole": 0.8,
+    "water-filled pothole": 0.9,
+    "puddle": 0.6,
+    "gravel": 0.7,
+    "traffic cone": 0.6,
+    "roadwork sign": 0.5,
+}
+"""The oracle's contextual risk c_vlm per ground-truth label: fixed, about what the embedded reasoner's rules give a
+clear find of each kind; its masks come with confidence 1."""
 GOAL_RADIUS_M = 2.0
 """A trial ends when the bike's reference point comes this close to the goal (the goal is reached), or when it
 crosses the road at the goal's distance along it further off (missed: a bike that missed its goal rides on, it
@@ -49,6 +70,8 @@ class LoopSettings:
     max_time_s: float = 20.0
     desired_speed_mps: float | None = None
     """The planner's v_max; None keeps the trial's start speed as the speed the rider wants."""
+    depth: DepthModel = "ideal"
+    """What the bike's depth sensor reports (clients/sim/sensors.py): exact, a stereo pair's, or nothing."""
     route_lookahead_s: float = 3.0
     """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed
     (``Route.steering_goal``): the planner's default horizon, so that the rollouts that follow the bend end nearest
@@ -87,10 +110,11 @@ class Environment(Protocol):
 class SimEnvironment:
     """The simulator's world: one trial of a scenario, its ray-cast camera and its truth bike."""
 
-    def __init__(self, trial: Trial, rng: np.random.Generator) -> None:
+    def __init__(self, trial: Trial, rng: np.random.Generator, depth: DepthModel = "ideal") -> None:
         """``rng`` drives the truth bike; the camera's sensor noise has a stream of its own spawned from it, so a
-        trial rides the same whether its frames are drawn or not."""
+        trial rides the same whether its frames are drawn or not. ``depth``: the depth sensor's model."""
         self.trial = trial
+        self._depth = depth
         self._sensor_rng = rng.spawn(1)[0]
         self.goal = trial.goal
         self.hazards = trial.world.hazards
@@ -110,7 +134,13 @@ class SimEnvironment:
 
     def observe(self) -> Frame:
         s = self._state
-        return self._renderer.render(self.trial.world, self.trial.appearance, s.x, s.y, s.yaw, s.lean, self._sensor_rng)
+        frame = self._renderer.render(
+            self.trial.world, self.trial.appearance, s.x, s.y, s.yaw, s.lean, self._sensor_rng
+        )
+        if self._depth == "ideal":
+            return frame
+        depth = sensed_depth(self._depth, frame.depth, frame.image, frame.intrinsics.fx, self._sensor_rng)
+        return dataclasses.replace(frame, depth=depth)
 
     def camera(self) -> CameraPose:
         s = self._state
@@ -145,6 +175,7 @@ StepHook = Callable[[StepView], None]
 class TrialOutcome:
     metrics: TrialMetrics
     record: TrialRecord
+    attribution: Attribution
 
 
 def _number(value: float) -> str:
@@ -152,16 +183,16 @@ def _number(value: float) -> str:
     return repr(float(value))
 
 
-def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str) -> dict[str, str]:
+def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str, with_png: bool = False) -> dict[str, str]:
     """The /riskmap form fields for a frame taken in ``state``; the map is used by its id only, so the answer
-    carries no PNG of it."""
+    carries no PNG of it unless ``with_png`` (for a look at what it shows)."""
     k = frame.intrinsics
     return {
         "speed": _number(max(state.v, 0.0)),
         "lean": _number(state.lean),
         "scene_id": scene_id,
         "mode": mode,
-        "png": "false",
+        "png": "true" if with_png else "false",
         **{name: _number(getattr(k, name)) for name in ("fx", "fy", "cx", "cy")},
     }
 
@@ -172,12 +203,41 @@ made this step)."""
 
 
 def riskmap_files(frame: Frame, jpeg_quality: int) -> Uploads:
-    """The /riskmap uploads: the frame as JPEG and its depth as a 16-bit millimetre PGM (uncompressed: the
-    simulator and the service share a machine, and a PNG would cost both of them a few milliseconds a step)."""
-    return {
-        "image": ("frame.jpg", encode_jpeg(frame.image, jpeg_quality), "image/jpeg"),
-        "depth": ("depth.pgm", encode_depth_pgm(frame.depth), "image/x-portable-graymap"),
-    }
+    """The /riskmap uploads: the frame as JPEG and its depth, where the bike has a depth sensor, as a 16-bit
+    millimetre PGM (uncompressed: the simulator and the service share a machine, and a PNG would cost both of them
+    a few milliseconds a step)."""
+    uploads = {"image": ("frame.jpg", encode_jpeg(frame.image, jpeg_quality), "image/jpeg")}
+    if frame.depth is not None:
+        uploads["depth"] = ("depth.pgm", encode_depth_pgm(frame.depth), "image/x-portable-graymap")
+    return uploads
+
+
+def oracle_request(frame: Frame, hazards: Sequence[Hazard]) -> tuple[dict[str, str], Uploads]:
+    """The oracle's extra /riskmap fields: the hazards the frame shows, by their ground-truth labels and
+    ``ORACLE_RISK``, and the frame's instance image as their ``segments`` (hazard i is id i + 1)."""
+    counts = np.bincount(frame.instances.ravel().astype(np.intp), minlength=len(hazards) + 1)
+    named = [
+        {
+            "label": truth_label(hazards[index - 1]),
+            "risk": ORACLE_RISK[truth_label(hazards[index - 1])],
+            "reasoning": "ground truth (oracle): the renderer's own mask",
+            "id": index,
+            "confidence": 1.0,
+        }
+        for index in (np.flatnonzero(counts[1:]) + 1).tolist()
+    ]
+    ok, png = cv2.imencode(".png", frame.instances.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    assert ok  # a uint16 image always encodes
+    return {"hazards": json.dumps(named)}, {"segments": ("segments.png", png.tobytes(), "image/png")}
+
+
+def sighting(answer: dict[str, Any], frame: Frame, state: BikeState, t: float, hazards: int) -> Sighting | None:
+    """What a /riskmap answer that carries its PNG shows of the frame's hazards (None for one without)."""
+    if answer.get("png") is None:
+        return None
+    cost = cv2.imdecode(np.frombuffer(base64.b64decode(answer["png"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    visible, mapped = map_coverage(cost, frame.instances, hazards)
+    return Sighting(t, state.x, state.y, max(state.v, 0.0), visible, mapped)
 
 
 ROUTE_MIN_LOOKAHEAD_M = 10.0
@@ -261,14 +321,27 @@ class ClosedLoop:
         self._maps.close()
         self._plans.close()
 
-    def _send_riskmap(self, uploads: Uploads, frame: Frame, state: BikeState, method: Method, scene_id: str) -> Pending:
+    def _send_riskmap(
+        self,
+        uploads: Uploads,
+        frame: Frame,
+        state: BikeState,
+        method: Method,
+        scene_id: str,
+        hazards: Sequence[Hazard],
+        with_png: bool,
+    ) -> Pending:
         mode = "no-vlm" if method == "no-vlm" else "full"
-        return self._maps.send_form("/riskmap", riskmap_fields(frame, state, mode, scene_id), uploads)
+        fields = riskmap_fields(frame, state, mode, scene_id, with_png)
+        if method == "oracle":  # the one place a method is given ground truth, and why it is only a bound
+            extra_fields, extra_files = oracle_request(frame, hazards)
+            fields, uploads = fields | extra_fields, uploads | extra_files
+        return self._maps.send_form("/riskmap", fields, uploads)
 
     def run(self, scenario: Scenario, trial_index: int, method: Method, run_id: str = "sim") -> TrialOutcome:
         """Trial ``trial_index`` of ``scenario`` in the simulator (the same trial for the same seed and index)."""
         rng = trial_rng(scenario, trial_index)
-        environment = SimEnvironment(scenario.trial(trial_index), rng)
+        environment = SimEnvironment(scenario.trial(trial_index), rng, self.settings.depth)
         return self.drive(environment, method, Rider(rng=rng), f"{run_id}-{scenario.name}-{trial_index}")
 
     def drive(self, environment: Environment, method: Method, rider: Rider, scene_prefix: str) -> TrialOutcome:
@@ -300,6 +373,16 @@ class ClosedLoop:
         def advance(applied: tuple[float, float], step: int) -> Observation:
             return observation(environment.step(*applied, settings.dt_s), step)
 
+        sightings: list[Sighting] = []
+        maps_sent = 0
+
+        def read_map(pending: Pending, frame: Frame, state: BikeState, t: float) -> dict[str, Any]:
+            answer = pending.result()
+            seen = sighting(answer, frame, state, t, len(environment.hazards))
+            if seen is not None:
+                sightings.append(seen)
+            return answer
+
         route = Route(environment.road, environment.goal)
         rows: list[tuple[float, ...]] = []
         riskmap: dict[str, Any] | None = None
@@ -317,9 +400,11 @@ class ClosedLoop:
             mapping = None
             if uploads is not None and frame is not None:
                 scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
-                mapping = self._send_riskmap(uploads, frame, state, method, scene_id)
+                looks = maps_sent % SIGHTING_EVERY == 0
+                mapping = self._send_riskmap(uploads, frame, state, method, scene_id, environment.hazards, looks)
+                maps_sent += 1
                 if not settings.pipeline or riskmap is None:  # the first plan waits for a map
-                    riskmap, map_frame, mapping = mapping.result(), frame, None
+                    riskmap, map_frame, mapping = read_map(mapping, frame, state, t), frame, None
             # /plan samples the map in the camera of the frame the map was made from.
             planned_in = map_frame or frame
             riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
@@ -335,7 +420,7 @@ class ClosedLoop:
                 self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
             rider.recommend(t, accel, steer_rate)
             if mapping is not None:  # the next step plans on this frame's map
-                riskmap, map_frame = mapping.result(), frame
+                riskmap, map_frame = read_map(mapping, frame, state, t), frame
             previous_yaw = state.yaw
             state, camera, frame, uploads = upcoming if upcoming is not None else advance(rider.apply(t), step + 1)
             yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
@@ -370,4 +455,13 @@ class ClosedLoop:
             wall_time_s=wall,
             steps=len(rows),
         )
-        return TrialOutcome(trial_metrics(record, environment.params), record)
+        metrics = trial_metrics(record, environment.params)
+        attribution = attribute(
+            environment.road,
+            environment.hazards,
+            sightings,
+            metrics.first_contact_t_s,
+            method != "dwa",
+            environment.params,
+        )
+        return TrialOutcome(metrics, record, attribution)

@@ -40,7 +40,8 @@ import numpy as np
 
 from clients.sim.render import Frame, Renderer
 from clients.sim.scenario import Scenario, ScenarioError, load_scenario
-from clients.sim.world import Hazard
+from clients.sim.sensors import DepthModel, sensed_depth
+from clients.sim.world import Distractor, Hazard, truth_label
 from service.backends.base import MetricDepth, Reasoning, Segment, Segmenter
 from service.backends.classical import ClassicalSegmenter, cue_kinds
 from service.backends.heuristic import HeuristicReasoner
@@ -112,12 +113,13 @@ class Perception:
 
 def perceive(backends: Backends, frame: Frame, speed: float, lean: float = 0.0) -> Perception:
     """What ``/riskmap`` in mode full computes before fusion: reasoner labels, then masks for them and the
-    vocabulary, with the frame's metric depth (the classical segmenter finds potholes from it)."""
+    vocabulary, with the frame's metric depth where it has one (the classical segmenter finds potholes from it)."""
     reasoning = backends.reason(frame.image, speed, lean)
     named = () if reasoning.degraded else tuple(hazard.label for hazard in reasoning.hazards)
     lowered = {label.lower() for label in named}
     labels = [*named, *(label for label in DEFAULT_VOCABULARY if label not in lowered)]
-    segments = backends.segmenter.segment(frame.image, labels, MetricDepth(frame.depth, frame.intrinsics))
+    depth = None if frame.depth is None else MetricDepth(frame.depth, frame.intrinsics)
+    segments = backends.segmenter.segment(frame.image, labels, depth)
     off_road = None if backends.off_road is None else backends.off_road(frame.image)
     return Perception(named, reasoning.degraded, [segment for segment in segments if segment.mask.any()], off_road)
 
@@ -156,12 +158,6 @@ def approach_frames(
             yield viewpoint, frame
 
 
-def truth_label(hazard: Hazard) -> str:
-    if hazard.kind == "pothole" and hazard.water_filled:
-        return "water-filled pothole"
-    return {"cone": "traffic cone", "sign": "roadwork sign"}.get(hazard.kind, hazard.kind)
-
-
 def label_kinds(label: str) -> frozenset[str]:
     """The cue kinds a label names (``cue_kinds``), plus "sign" for any sign: the cues have no sign kind, but a VLM
     may name one and a prompted segmenter find it."""
@@ -188,6 +184,8 @@ class FrameScore:
     degraded: bool
     road: RoadScore | None = None
     """None when the road is not looked for, or the frame has no ground truth of it."""
+    distractors: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)
+    """Per distractor kind in view: (its pixels, those of them segmented as some hazard)."""
 
 
 @dataclass(frozen=True)
@@ -211,6 +209,26 @@ def score_road(frame: Frame, off_road: np.ndarray | None) -> RoadScore | None:
     marked = np.zeros(near.shape, dtype=bool) if off_road is None else off_road
     asphalt, verge = ground & ~frame.off_road, ground & frame.off_road
     return RoadScore(int(asphalt.sum()), int((asphalt & marked).sum()), int(verge.sum()), int((verge & marked).sum()))
+
+
+def score_distractors(
+    frame: Frame, distractors: Sequence[Distractor], perception: Perception
+) -> dict[str, tuple[int, int]]:
+    """Per distractor kind with ``MIN_PIXELS`` or more in view: its pixels, and those segmented as any hazard."""
+    if frame.marks is None or not distractors:
+        return {}
+    predicted = np.logical_or.reduce(
+        [segment.mask for segment in perception.segments] or [np.zeros_like(frame.marks, bool)]
+    )
+    ids = frame.marks.ravel().astype(np.intp)
+    pixels = np.bincount(ids, minlength=len(distractors) + 1)
+    hits = np.bincount(ids, weights=predicted.ravel(), minlength=len(distractors) + 1)
+    scores: dict[str, tuple[int, int]] = {}
+    for index, mark in enumerate(distractors, start=1):
+        if pixels[index] >= MIN_PIXELS:
+            seen, hit = scores.get(mark.kind, (0, 0))
+            scores[mark.kind] = (seen + int(pixels[index]), hit + int(hits[index]))
+    return scores
 
 
 def score_frame(frame: Frame, hazards: Sequence[Hazard], perception: Perception, distance_m: float) -> FrameScore:
@@ -265,6 +283,20 @@ def _road_summary(scores: Sequence[FrameScore]) -> dict[str, object] | None:
         "asphalt_marked_off_road": _ratio(sum(road.asphalt_marked for road in roads), asphalt),
         "verge_found": _ratio(sum(road.verge_found for road in roads), verge),
     }
+
+
+def _distractor_summary(scores: Sequence[FrameScore]) -> dict[str, dict[str, object]]:
+    """Per distractor kind: the frames showing it, those where ``MIN_PIXELS`` or more of it were segmented as a
+    hazard (false-positive frames), and the share of its pixels so segmented, pooled."""
+    summary: dict[str, dict[str, object]] = {}
+    for kind in sorted({kind for score in scores for kind in score.distractors}):
+        counts = [score.distractors[kind] for score in scores if kind in score.distractors]
+        summary[kind] = {
+            "frames": len(counts),
+            "false_positive_frames": sum(hit >= MIN_PIXELS for _, hit in counts),
+            "false_positive_pixels": _ratio(sum(hit for _, hit in counts), sum(seen for seen, _ in counts)),
+        }
+    return summary
 
 
 def _ratio(part: float, whole: float) -> float | None:
@@ -337,20 +369,25 @@ def evaluate_perception(
     distances_m: Sequence[float] = DISTANCES_M,
     backends: Backends | None = None,
     progress: bool = False,
+    depth: DepthModel = "ideal",
 ) -> dict[str, object]:
     """The report over the first ``trials`` trials of each scenario (at most its own count); ``backends`` default
-    to the configured ones."""
+    to the configured ones; ``depth``: the depth sensor model the backends are given the frames' depth through."""
     if backends is None:
         with configured_backends() as configured:
-            return evaluate_perception(scenarios, trials, distances_m, configured, progress)
+            return evaluate_perception(scenarios, trials, distances_m, configured, progress, depth)
     scores = []
     for scenario in scenarios:
         count = min(trials, scenario.trials)
         for index in range(count):
             trial = scenario.trial(index)
+            rng = np.random.default_rng([scenario.seed, index, 2])
             for viewpoint, frame in approach_frames(scenario, index, distances_m):
-                perception = perceive(backends, frame, trial.start[3])
+                sensed = sensed_depth(depth, frame.depth, frame.image, frame.intrinsics.fx, rng)
+                perception = perceive(backends, dataclasses.replace(frame, depth=sensed), trial.start[3])
                 score = score_frame(frame, trial.world.hazards, perception, viewpoint.distance_m)
+                marks = score_distractors(frame, trial.world.distractors, perception)
+                score = dataclasses.replace(score, distractors=marks)
                 if backends.off_road is not None:
                     score = dataclasses.replace(score, road=score_road(frame, perception.off_road))
                 scores.append(score)
@@ -370,6 +407,8 @@ def evaluate_perception(
         "degraded_frames": sum(score.degraded for score in scores),
         "labels": {label: _label_summary(label, scores, distances_m) for label in LABELS},
         "road_surface": _road_summary(scores),
+        "depth": depth,
+        "distractors": _distractor_summary(scores),
         "reasoner_naming": {
             "overall": _naming(scores),
             "by_distance": {
@@ -391,7 +430,7 @@ def perception_table(report: dict[str, object]) -> str:
     lines = [
         f"perception on {report['frames']} rendered frames of {len(report['scenarios'])} scenarios "  # type: ignore[arg-type]
         f"(up to {report['trials']} trials, {' / '.join(bands)} m before each hazard); "
-        f"reasoner {report['reasoner']}, segmenter {report['segmenter']}",
+        f"reasoner {report['reasoner']}, segmenter {report['segmenter']}, depth sensor {report['depth']}",
         *(f"  note: {note}" for note in report["notes"]),  # type: ignore[attr-defined]
         "IoU: the segmenter's, mean over the frames showing the label, then by distance; FP frames: frames without "
         "the label where it was segmented anyway; named: the share of the label's frames the reasoner named it in",
@@ -417,6 +456,14 @@ def perception_table(report: dict[str, object]) -> str:
         wrong = ", ".join(f"{label} {count}" for label, count in row["wrongly_named"].items())
         line = f"{name:<22}{row['frames']:>7}{recall:>18}{precision:>18}"
         lines.append(f"{line}  wrongly named: {wrong}" if wrong else line)
+    distractors: dict[str, dict[str, object]] = report.get("distractors") or {}  # type: ignore[assignment]
+    if distractors:
+        lines += ["", f"{'distractor (no hazard)':<22}{'frames':>7}{'FP frames':>12}{'FP pixels':>12}"]
+        for kind, row in distractors.items():
+            lines.append(
+                f"{kind:<22}{row['frames']:>7}{row['false_positive_frames']:>12}"
+                f"{_cell(row['false_positive_pixels'], '.1%'):>12}"
+            )
     road = report.get("road_surface")
     if road:
         lines += [
@@ -438,7 +485,7 @@ def perception_command(args: argparse.Namespace) -> int:
     except ScenarioError as error:
         print(f"aras perception: {error}", file=sys.stderr)
         return 2
-    report = evaluate_perception(scenarios, trials=args.trials, progress=True)
+    report = evaluate_perception(scenarios, trials=args.trials, progress=True, depth=args.depth)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -9,9 +9,11 @@ from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 
+from clients.sim.attribution import summarize
 from clients.sim.loop import LoopSettings, Method, TrialOutcome
 from clients.sim.metrics import aggregate
 from clients.sim.scenario import Scenario, load_scenario
+from clients.sim.sensors import DepthModel
 from clients.sim.slots import job_slots
 
 
@@ -58,7 +60,7 @@ def run_sim(
     label = f"{scenario.name} {method}" if progress else None
     with service_urls(urls, replicas) as bases:
         outcomes = drive_trials(bases, scenario, method, count, jobs, settings, publish, label)
-    return sim_report(scenario, scenario_path, method, outcomes)
+    return sim_report(scenario, scenario_path, method, outcomes, settings.depth)
 
 
 def drive_trials(
@@ -98,16 +100,23 @@ def drive_cells(
 
 
 def sim_report(
-    scenario: Scenario, scenario_path: str | Path, method: Method, outcomes: Sequence[TrialOutcome]
+    scenario: Scenario,
+    scenario_path: str | Path,
+    method: Method,
+    outcomes: Sequence[TrialOutcome],
+    depth: DepthModel = "ideal",
 ) -> dict[str, object]:
-    """One scenario × method: the aggregate metrics, every trial's metrics and every trial's path."""
+    """One scenario × method: the aggregate metrics, the failure causes and detection ranges
+    (clients/sim/attribution.py), every trial's metrics and attribution, and every trial's path."""
     return {
         "scenario": scenario.name,
         "path": str(scenario_path),
         "method": method,
         "seed": scenario.seed,
+        "depth": depth,
         **aggregate([outcome.metrics for outcome in outcomes]),
-        "trials_detail": [asdict(outcome.metrics) for outcome in outcomes],
+        **summarize([o.attribution for o in outcomes], [o.record.hazards for o in outcomes]),
+        "trials_detail": [asdict(outcome.metrics) | asdict(outcome.attribution) for outcome in outcomes],
         "paths": [{"x": outcome.record.x, "y": outcome.record.y} for outcome in outcomes],
     }
 
@@ -116,9 +125,11 @@ def print_summary(report: dict[str, object], as_json: bool) -> None:
     if as_json:
         print(json.dumps(report))
         return
+    causes = ", ".join(f"{n} {cause}" for cause, n in report["failure_causes"].items() if n)  # type: ignore[union-attr]
     print(
         f"{report['scenario']} · {report['method']}: success {float(report['success_rate']):.0%} over "
-        f"{report['trials']} trials, exposure {float(report['exposure_distance_m']):.2f} m, clearance "
-        f"{float(report['clearance_m']):.2f} m, off the asphalt in {float(report['off_road_rate']):.0%} of trials, "
-        f"{float(report['control_hz']):.1f} steps/s"
+        f"{report['trials']} trials ({report['depth']} depth), exposure "
+        f"{float(report['exposure_distance_m']):.2f} m, clearance {float(report['clearance_m']):.2f} m, off the "
+        f"asphalt in {float(report['off_road_rate']):.0%} of trials, {float(report['control_hz']):.1f} steps/s"
+        + (f"; failures: {causes}" if causes else "")
     )

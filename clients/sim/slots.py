@@ -33,6 +33,8 @@ Trial = tuple[Scenario, int, Method]
 _POLL_S = 1.0
 """How often a wait for a slot process's message checks that the processes are still alive."""
 _STOP_TIMEOUT_S = 30.0
+_BAR = 24
+"""The progress bar's width in characters."""
 
 
 class TrialFailedError(RuntimeError):
@@ -72,7 +74,9 @@ def progress_line(label: str, done: int, count: int, elapsed_s: float) -> str:
     """``label``'s progress after ``done`` of ``count`` trials, with the time the rest would take at the pace so
     far."""
     left_s = elapsed_s / done * (count - done)
-    return f"{label}: trial {done}/{count}, {_clock(elapsed_s)} so far, about {_clock(left_s)} to go"
+    filled = round(_BAR * done / count)
+    bar = "[" + "#" * filled + "." * (_BAR - filled) + "]"
+    return f"{label}: {bar} trial {done}/{count}, {_clock(elapsed_s)} so far, about {_clock(left_s)} to go"
 
 
 def _clock(seconds: float) -> str:

@@ -193,14 +193,15 @@ def test_the_demo_prints_a_table_i_row_per_method_and_writes_its_figures(short_s
 
 
 def test_progress_says_how_long_the_rest_would_take_at_the_pace_so_far(capsys: pytest.CaptureFixture[str]):
-    assert progress_line("aras eval", 3, 12, 90.0) == "aras eval: trial 3/12, 1:30 so far, about 4:30 to go"
+    bar = "[" + "#" * 6 + "." * 18 + "]"
+    assert progress_line("aras eval", 3, 12, 90.0) == f"aras eval: {bar} trial 3/12, 1:30 so far, about 4:30 to go"
     assert progress_line("x", 12, 12, 3601.0).endswith("60:01 so far, about 0:00 to go")
     progress = Progress("sim", 3)
     for done in (1, 2, 3):
         progress.advance(done)
     progress.close()
     lines = capsys.readouterr().err.split("\r")
-    assert lines[-1].startswith("sim: trial 3/3, 0:00 so far") and lines[-1].endswith("\n")
+    assert lines[-1].startswith(f"sim: [{'#' * 24}] trial 3/3, 0:00 so far") and lines[-1].endswith("\n")
 
 
 def _stub_service(request: StubRequest) -> tuple[int, object]:
