@@ -42,6 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = _store(settings, metrics)
+        await store.ping()  # so that a password Redis refuses is logged at start-up, not at the first request
         pool = WorkerPool(
             settings.device_list(),
             lambda device: DeviceEngine(device, settings).handlers(),

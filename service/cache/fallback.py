@@ -9,7 +9,7 @@ import logging
 from collections.abc import Awaitable, Callable
 from typing import TypeVar
 
-from service.cache.stores import MemoryStore, Store, StoreUnavailable
+from service.cache.stores import MemoryStore, Store, StoreCredentialsRejected, StoreUnavailable
 from service.observability import Metrics
 
 log = logging.getLogger(__name__)
@@ -36,19 +36,25 @@ class FallbackStore:
         self._metrics = metrics
         self._probe: asyncio.Task[None] | None = None
         """Set exactly while `shared` is considered lost: the task waiting for it to answer again."""
+        self._refused = False
+        """Whether it was lost by refusing the credentials (a configuration error) rather than by not answering."""
 
     async def _run(self, operation: Callable[[Store], Awaitable[T]]) -> T:
         if self._probe is None:
             try:
                 return await operation(self._shared)
             except StoreUnavailable as error:
-                self._fall_back(str(error))
+                self._fall_back(error)
         return await operation(self._local)
 
-    def _fall_back(self, reason: str) -> None:
+    def _fall_back(self, error: StoreUnavailable) -> None:
         if self._probe is not None:  # many requests fail at once when Redis goes: one warning per outage
             return
-        log.warning("shared cache lost, caching in this replica's memory until it answers again: %s", reason)
+        self._refused = isinstance(error, StoreCredentialsRejected)
+        if self._refused:
+            log.error("%s; caching in this replica's memory, and /readyz answers 503, until it accepts them", error)
+        else:
+            log.warning("shared cache lost, caching in this replica's memory until it answers again: %s", error)
         self._metrics.cache_fallback.set(1)
         self._metrics.cache_fallbacks.inc()
         self._probe = asyncio.create_task(self._wait_for_shared(), name="cache-probe")
@@ -56,11 +62,12 @@ class FallbackStore:
     async def _wait_for_shared(self) -> None:
         while True:
             await asyncio.sleep(self._retry_s)
-            if await self._shared.ping():
-                break
+            with contextlib.suppress(StoreCredentialsRejected):  # still refused: wait on, as for an outage
+                if await self._shared.ping():
+                    break
         log.info("shared cache (%s) answers again; using it", self._shared.describe())
         self._metrics.cache_fallback.set(0)
-        self._probe = None
+        self._probe, self._refused = None, False
 
     async def get(self, key: str) -> bytes | None:
         return await self._run(lambda store: store.get(key))
@@ -83,16 +90,23 @@ class FallbackStore:
         await self._run(lambda store: store.release_lock(name, token))
 
     async def ping(self) -> bool:
-        """Pings `shared` while it is in use, so that an idle replica's /readyz notices an outage too. True: when
-        Redis does not answer, the memory fallback does."""
-        if self._probe is None and not await self._shared.ping():
-            self._fall_back(f"{self._shared.describe()} did not answer PING")
-        return True
+        """Pings `shared` while it is in use, so that an idle replica's /readyz notices an outage too. True when
+        Redis does not answer: the memory fallback does. False while Redis refuses the credentials: a wrong
+        password is a configuration error that readiness must show (a rollout with it then stops at its first
+        replica), where an outage of the one Redis every replica shares must not take them all out."""
+        if self._probe is None:
+            try:
+                if not await self._shared.ping():
+                    self._fall_back(StoreUnavailable(f"{self._shared.describe()} did not answer PING"))
+            except StoreCredentialsRejected as error:
+                self._fall_back(error)
+        return not self._refused
 
     def describe(self) -> str:
         if self._probe is None:
             return self._shared.describe()
-        return f"memory (fallback: {self._shared.describe()} unreachable)"
+        lost = "refused the credentials" if self._refused else "unreachable"
+        return f"memory (fallback: {self._shared.describe()} {lost})"
 
     async def close(self) -> None:
         if self._probe is not None:

@@ -22,6 +22,11 @@ class StoreUnavailable(Exception):  # noqa: N818 (the name is the HTTP layer's c
     """The store's backend cannot be reached; the HTTP layer answers 503 rather than computing uncached."""
 
 
+class StoreCredentialsRejected(StoreUnavailable):
+    """The backend answers but refuses the credentials (a wrong or missing password): a configuration error, which
+    waiting does not mend, unlike an outage."""
+
+
 class Store(Protocol):
     async def get(self, key: str) -> bytes | None:
         """The value stored under key, or None when absent or expired."""
@@ -45,7 +50,8 @@ class Store(Protocol):
         ...
 
     async def ping(self) -> bool:
-        """Whether the backend answers (for readiness probes); never raises."""
+        """Whether the backend answers (for readiness probes); raises StoreCredentialsRejected only, when it answers
+        but refuses the credentials."""
         ...
 
     def describe(self) -> str:
@@ -190,10 +196,21 @@ class RedisStore:
     def _reaching(self, operation: str) -> Iterator[None]:
         # redis.exceptions.RedisError covers redis' own ConnectionError/TimeoutError and server errors;
         # OSError covers the builtin ConnectionError/TimeoutError a socket can raise directly.
+        # A password Redis refuses reads as AuthenticationError (WRONGPASS), none where one is needed as NOAUTH.
+        # Neither message holds the password.
         try:
             yield
+        except redis.exceptions.AuthenticationError as exc:
+            raise StoreCredentialsRejected(self._refused(operation, exc)) from exc
+        except redis.exceptions.ResponseError as exc:
+            if str(exc).startswith(("NOAUTH", "WRONGPASS")):
+                raise StoreCredentialsRejected(self._refused(operation, exc)) from exc
+            raise StoreUnavailable(f"redis at {self._where} failed during {operation}: {exc}") from exc
         except (redis.exceptions.RedisError, OSError) as exc:
             raise StoreUnavailable(f"redis at {self._where} failed during {operation}: {exc}") from exc
+
+    def _refused(self, operation: str, exc: Exception) -> str:
+        return f"redis at {self._where} refused the credentials of ARAS_REDIS_URL during {operation}: {exc}"
 
     async def get(self, key: str) -> bytes | None:
         with self._reaching("GET"):
@@ -241,8 +258,11 @@ class RedisStore:
 
     async def ping(self) -> bool:
         try:
-            return bool(await self._client.ping())
-        except (redis.exceptions.RedisError, OSError):
+            with self._reaching("PING"):
+                return bool(await self._client.ping())
+        except StoreCredentialsRejected:
+            raise
+        except StoreUnavailable:
             return False
 
     def describe(self) -> str:

@@ -63,8 +63,8 @@ def sample() -> Sample:
     return Sample(scene, cv2.imencode(".jpg", frame)[1].tobytes(), cv2.imencode(".png", frame)[1].tobytes())
 
 
-def wait_for_ping(process: subprocess.Popen[bytes], port: int, log: Path, deadline_s: float = 10.0) -> None:
-    client = redis.Redis(host="127.0.0.1", port=port, socket_timeout=0.5, socket_connect_timeout=0.5)
+def wait_for_ping(process: subprocess.Popen[bytes], url: str, log: Path, deadline_s: float = 10.0) -> None:
+    client = redis.Redis.from_url(url, socket_timeout=0.5, socket_connect_timeout=0.5)
     deadline = time.monotonic() + deadline_s
     try:
         while True:
@@ -84,16 +84,33 @@ def wait_for_ping(process: subprocess.Popen[bytes], port: int, log: Path, deadli
 
 class RedisServer:
     """A throwaway redis-server on a loopback port, without persistence, that a test may kill and start again on
-    the same port (as a Redis outage and its recovery look to the service)."""
+    the same port (as a Redis outage and its recovery look to the service). With ``password`` it asks for one
+    (requirepass); with ``tls`` (a certificate and its key, the certificate also the CA) it speaks TLS only."""
 
-    def __init__(self, log: Path) -> None:
+    def __init__(self, log: Path, password: str | None = None, tls: tuple[Path, Path] | None = None) -> None:
         self.port = free_port()
         self.log = log
+        self.password, self.tls = password, tls
         self.process: subprocess.Popen[bytes] | None = None
+
+    def url_with(self, password: str | None) -> str:
+        """The URL of this server, with ``password`` in it (if any)."""
+        scheme = "rediss" if self.tls else "redis"
+        credentials = f":{password}@" if password is not None else ""
+        query = f"?ssl_ca_certs={self.tls[0]}" if self.tls else ""
+        return f"{scheme}://{credentials}127.0.0.1:{self.port}/0{query}"
 
     @property
     def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
+        return self.url_with(self.password)
+
+    def _options(self) -> list[str]:
+        options = ["--requirepass", self.password] if self.password is not None else []
+        if self.tls is None:
+            return ["--port", str(self.port), *options]
+        cert, key = (str(path) for path in self.tls)
+        tls = ["--tls-cert-file", cert, "--tls-key-file", key, "--tls-ca-cert-file", cert, "--tls-auth-clients", "no"]
+        return ["--port", "0", "--tls-port", str(self.port), *tls, *options]
 
     def start(self) -> None:
         server = shutil.which("redis-server")
@@ -101,11 +118,11 @@ class RedisServer:
             pytest.fail("redis-server is required: apt-get install redis-server")
         with self.log.open("ab") as log_file:
             self.process = subprocess.Popen(
-                [server, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+                [server, *self._options(), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
             )
-        wait_for_ping(self.process, self.port, self.log)
+        wait_for_ping(self.process, self.url, self.log)
 
     def kill(self) -> None:
         """SIGKILL: gone the way a crashed server or a lost network is, with no goodbye to its clients."""
@@ -124,8 +141,10 @@ class RedisServer:
 
 
 @contextmanager
-def running_redis(log: Path) -> Iterator[RedisServer]:
-    server = RedisServer(log)
+def running_redis(
+    log: Path, password: str | None = None, tls: tuple[Path, Path] | None = None
+) -> Iterator[RedisServer]:
+    server = RedisServer(log, password, tls)
     try:
         server.start()
         yield server

@@ -30,7 +30,7 @@ async def readyz(services: ServicesDep) -> Ready:
     cache_ok = await services.store.ping()
     if not services.pool.ready or not cache_ok:
         reasons = [] if services.pool.ready else [f"{status['alive']} of {len(status['workers'])} workers alive"]
-        reasons += [] if cache_ok else ["cache store unreachable"]
+        reasons += [] if cache_ok else [f"cache store: {services.store.describe()}"]
         raise ApiError(503, "not_ready", "not ready: " + "; ".join(reasons), None, {"Retry-After": "1"})
     return Ready(
         status="ready",
