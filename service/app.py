@@ -9,7 +9,9 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from service import __version__
+from service.api.auth import AccessPolicy, AuthMiddleware, install_openapi_security
 from service.api.errors import install_error_handlers
+from service.api.keys import load_keys
 from service.api.middleware import BodyLimitMiddleware, InFlightLimitMiddleware, ObservabilityMiddleware
 from service.api.routes import dashboard, health, plan, reason, riskmap
 from service.cache.fallback import FallbackStore
@@ -31,12 +33,21 @@ vision, not a VLM."""
 def _store(settings: Settings, metrics: Metrics) -> Store:
     local = MemoryStore(max_entries=settings.cache_max_entries)
     if settings.redis_url:
-        return FallbackStore(RedisStore(settings.redis_url), local, settings.redis_retry_s, metrics)
+        shared = RedisStore(settings.redis_url.get_secret_value())
+        return FallbackStore(shared, local, settings.redis_retry_s, metrics)
     return local
+
+
+def _access_policy(settings: Settings) -> AccessPolicy:
+    public = health.PUBLIC_PATHS | ({health.METRICS_PATH} if settings.metrics_public else set())
+    return AccessPolicy(open_paths=frozenset(public | dashboard.PAGE_PATHS), feed_route=dashboard.FEED_ROUTE)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    # Read here, not in the lifespan: a key file that cannot be read stops the service before it listens.
+    api_keys, feed_keys = load_keys("ARAS_API_KEYS", settings.api_keys), load_keys("ARAS_FEED_KEYS", settings.feed_keys)
+    policy = _access_policy(settings)
     metrics = new_metrics()
 
     @asynccontextmanager
@@ -90,9 +101,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (reason, riskmap, plan, health):
         app.include_router(module.router)
     dashboard.install(app)
+    install_openapi_security(app, policy)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.max_in_flight is not None:
         app.add_middleware(InFlightLimitMiddleware, max_in_flight=settings.max_in_flight)
+    # Outside the limits, so a caller without a key learns nothing about them; inside CORS, so a browser can read
+    # its 401 (and a preflight, which carries no key, is answered by CORS).
+    app.add_middleware(AuthMiddleware, policy=policy, api_keys=api_keys, feed_keys=feed_keys)
     if settings.cors_origin_list():  # outside the limits: a browser can read their 413 and 503 answers too
         app.add_middleware(
             CORSMiddleware,

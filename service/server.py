@@ -4,7 +4,9 @@ simulator, benchmarks), and ``aras openapi`` to regenerate the checked-in spec."
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import json
+import logging
 import os
 import socket
 import subprocess
@@ -23,6 +25,25 @@ from service.app import create_app
 from service.logs import configure_logging
 from service.settings import Settings
 
+log = logging.getLogger(__name__)
+
+
+def _loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name: only localhost is sure to stay on this machine
+        return host == "localhost"
+
+
+def exposure_warning(settings: Settings) -> str | None:
+    """What ``aras serve`` warns of when it listens beyond loopback with no API keys; None when it does not."""
+    if settings.api_keys is not None or _loopback(settings.host):
+        return None
+    return (
+        f"ARAS_API_KEYS is not set and the service listens on {settings.host}: anyone who can reach the port may "
+        "call every endpoint and post to the dashboard feed"
+    )
+
 
 def serve(host: str | None = None, port: int | None = None) -> int:
     import uvicorn
@@ -30,6 +51,9 @@ def serve(host: str | None = None, port: int | None = None) -> int:
     overrides = {key: value for key, value in (("host", host), ("port", port)) if value is not None}
     settings = Settings(**overrides)
     configure_logging(settings.log_level)
+    warning = exposure_warning(settings)
+    if warning is not None:
+        log.warning(warning)
     # Our middleware writes the access log as JSON with the request id; uvicorn's own would repeat it.
     uvicorn.run(
         create_app(settings),

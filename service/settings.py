@@ -41,8 +41,9 @@ class Settings(BaseSettings):
     speed_bucket_mps: float = Field(2.0, gt=0.0)
     lean_bucket_rad: float = Field(0.1, gt=0.0)
     riskmap_ttl_s: float = Field(600.0, gt=0.0)
-    redis_url: str | None = None
-    """When set, the scene cache and risk maps live in Redis, shared by every replica."""
+    redis_url: SecretStr | None = None
+    """When set, the scene cache and risk maps live in Redis, shared by every replica. Secret: it may hold the
+    password (``redis://:PASSWORD@host:6379/0``, ``rediss://`` for TLS)."""
     redis_retry_s: float = Field(1.0, gt=0.0, le=60.0)
     """While Redis is unreachable a replica caches in its own memory (and says so in /readyz and /metrics); this
     is how often it checks whether Redis is back."""
@@ -69,6 +70,15 @@ class Settings(BaseSettings):
     depth_model_path: str | None = None
     """Local directory of a Depth Anything checkpoint (transformers format)."""
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    api_keys: SecretStr | None = None
+    """A comma list of keys, or ``@/path/to/file`` with one key per line (a mounted Kubernetes Secret). Set, every
+    endpoint but /livez, /readyz and the dashboard's page needs ``Authorization: Bearer <key>``; unset, the
+    service is open (local development)."""
+    feed_keys: SecretStr | None = None
+    """The keys that may POST /dashboard/feed (what the rider's dashboard shows next), in the form of
+    ``api_keys``; an API key alone may not."""
+    metrics_public: bool = False
+    """True: /metrics needs no key, for a scraper that sends none."""
     cors_origins: str | None = None
     """Comma-separated origins (``https://dash.example.com``) whose pages may call the API from a browser, e.g. a
     dashboard served elsewhere; ``*`` for any. Unset: no CORS headers (same-origin pages, such as /dashboard/)."""

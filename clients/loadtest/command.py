@@ -6,6 +6,7 @@ import argparse
 import json
 from collections.abc import Callable
 
+from clients import credentials
 from clients.loadtest import DEFAULT_TARGET_MS, ENDPOINTS
 
 
@@ -37,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--step-factor", type=positive(float), default=1.25, help="rate multiplier per step")
     parser.add_argument("--max-rate", type=positive(float), default=2000.0, help="the step load's last rate")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    credentials.add_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -52,6 +54,7 @@ def main(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         seed=args.seed,
         shots=args.shots,
+        credentials=credentials.from_args(args),
     )
     step = (args.step_factor, args.max_rate) if args.step else None
     report = run_loadtest(args.url, options, step)

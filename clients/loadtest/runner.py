@@ -111,10 +111,13 @@ def status_class(status: int) -> str:
     return f"{status // 100}xx"
 
 
-def client_for(url: str, concurrency: int | None, timeout_s: float) -> httpx.AsyncClient:
-    """One connection per request in flight: with a cap, at most that many; without, as many as arrivals need."""
+def client_for(
+    url: str, concurrency: int | None, timeout_s: float, headers: dict[str, str] | None = None
+) -> httpx.AsyncClient:
+    """One connection per request in flight: with a cap, at most that many; without, as many as arrivals need.
+    ``headers`` go with every request (the API key's)."""
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency or 1024)
-    return httpx.AsyncClient(base_url=url, timeout=httpx.Timeout(timeout_s), limits=limits)
+    return httpx.AsyncClient(base_url=url, timeout=httpx.Timeout(timeout_s), limits=limits, headers=headers)
 
 
 async def send(client: httpx.AsyncClient, request: LoadRequest) -> tuple[str, httpx.Response | None]:

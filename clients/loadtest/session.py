@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
 
+from clients.credentials import Credentials
 from clients.loadtest import DEFAULT_TARGET_MS, Endpoint
 from clients.loadtest.arrivals import poisson_schedule
 from clients.loadtest.payloads import Payloads, render_shots, request_source
@@ -29,6 +30,7 @@ class LoadOptions:
     seed: int = 0
     shots: int = 16
     scene_every: int = 20
+    credentials: Credentials = field(default_factory=Credentials)
 
 
 async def riskmap_ids(client: httpx.AsyncClient, payloads: Payloads) -> list[str]:
@@ -67,7 +69,7 @@ class LoadSession:
 
 async def _loadtest(url: str, options: LoadOptions, step: tuple[float, float] | None) -> dict[str, Any]:
     payloads = Payloads(render_shots(options.shots, seed=options.seed))
-    async with client_for(url, options.concurrency, options.timeout_s) as client:
+    async with client_for(url, options.concurrency, options.timeout_s, options.credentials.headers()) as client:
         session = LoadSession(client, options, payloads)
         await session.prepare()
         if step is None:

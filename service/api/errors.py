@@ -64,7 +64,9 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 COMMON_ERRORS = (413, 415, 422, 429, 503, 504)
 
 
-def _body(status: int, code: str, message: str, field: str | None, headers: dict[str, str] | None = None):
+def error_response(
+    status: int, code: str, message: str, field: str | None, headers: dict[str, str] | None = None
+) -> JSONResponse:
     content = ErrorBody(error=ErrorDetail(code=code, message=message, field=field)).model_dump()
     return JSONResponse(status_code=status, content=content, headers=headers)
 
@@ -77,7 +79,7 @@ def _validation_field(location: tuple[Any, ...]) -> str | None:
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_: Request, error: ApiError) -> JSONResponse:
-        return _body(error.status, error.code, error.message, error.field, error.headers)
+        return error_response(error.status, error.code, error.message, error.field, error.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, error: RequestValidationError) -> JSONResponse:
@@ -85,43 +87,44 @@ def install_error_handlers(app: FastAPI) -> None:
         # A body that is not JSON at all has no field; its location is only a character offset.
         field = None if first.get("type") == "json_invalid" else _validation_field(tuple(first.get("loc", ())))
         message = f"{field}: {first.get('msg')}" if field else str(first.get("msg"))
-        return _body(422, str(first.get("type", "invalid")), message, field)
+        return error_response(422, str(first.get("type", "invalid")), message, field)
 
     @app.exception_handler(InputError)
     async def input_error(_: Request, error: InputError) -> JSONResponse:
-        return _body(422, "invalid_value", str(error), error.field)
+        return error_response(422, "invalid_value", str(error), error.field)
 
     @app.exception_handler(ImageError)
     async def image_error(_: Request, error: ImageError) -> JSONResponse:
-        return _body(error.status, error.code, error.message, error.field)
+        return error_response(error.status, error.code, error.message, error.field)
 
     @app.exception_handler(Overloaded)
     async def overloaded(_: Request, error: Overloaded) -> JSONResponse:
-        return _body(429, "overloaded", str(error), None, {"Retry-After": str(error.retry_after_s)})
+        return error_response(429, "overloaded", str(error), None, {"Retry-After": str(error.retry_after_s)})
 
     @app.exception_handler(DeadlineExceeded)
     async def deadline(_: Request, error: DeadlineExceeded) -> JSONResponse:
-        return _body(504, "deadline_exceeded", str(error), None)
+        return error_response(504, "deadline_exceeded", str(error), None)
 
     @app.exception_handler(WorkerUnavailable)
     async def unavailable(_: Request, error: WorkerUnavailable) -> JSONResponse:
-        return _body(503, "worker_unavailable", str(error), None, {"Retry-After": "1"})
+        return error_response(503, "worker_unavailable", str(error), None, {"Retry-After": "1"})
 
     @app.exception_handler(BackendError)
     async def backend(_: Request, error: BackendError) -> JSONResponse:
         log.error("backend failed: %s", error, exc_info=error.__cause__)
-        return _body(503, "backend_error", str(error), None, {"Retry-After": "1"})
+        return error_response(503, "backend_error", str(error), None, {"Retry-After": "1"})
 
     @app.exception_handler(StoreUnavailable)
     async def store(_: Request, error: StoreUnavailable) -> JSONResponse:
-        return _body(503, "cache_unavailable", str(error), None, {"Retry-After": "1"})
+        return error_response(503, "cache_unavailable", str(error), None, {"Retry-After": "1"})
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_: Request, error: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(error.status_code, "http_error")
-        return _body(error.status_code, code, str(error.detail), None, getattr(error, "headers", None))
+        return error_response(error.status_code, code, str(error.detail), None, getattr(error, "headers", None))
 
     @app.exception_handler(Exception)
     async def unexpected(_: Request, error: Exception) -> JSONResponse:
         log.exception("unexpected error")
-        return _body(500, "internal_error", "internal error; the request id in X-Request-ID finds it in the logs", None)
+        message = "internal error; the request id in X-Request-ID finds it in the logs"
+        return error_response(500, "internal_error", message, None)

@@ -83,7 +83,7 @@ def test_the_settings_are_valid_and_wired_to_what_is_deployed() -> None:
         for path in (settings.gdino_path, settings.sam_path, settings.depth_model_path)
     )
 
-    redis = urlsplit(settings.redis_url or "")
+    redis = urlsplit(settings.redis_url.get_secret_value() if settings.redis_url else "")
     service = manifests[("Service", redis.hostname)]
     assert redis.port in [port["port"] for port in service["spec"]["ports"]]
     assert service["spec"]["selector"] == manifests[("Deployment", redis.hostname)]["spec"]["selector"]["matchLabels"]

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from service.cli import main
-from tests.service.conftest import LiveServer
+from tests.service.conftest import API_KEY, LiveServer
 
 REQUIRED = {
     "offered_rps",
@@ -25,7 +25,7 @@ REQUIRED = {
 
 
 def _loadtest(capsys: pytest.CaptureFixture[str], url: str, *extra: str) -> dict:
-    assert main(["loadtest", "--url", url, "--shots", "2", "--json", *extra]) == 0
+    assert main(["loadtest", "--url", url, "--api-key", API_KEY, "--shots", "2", "--json", *extra]) == 0
     return json.loads(capsys.readouterr().out)
 
 

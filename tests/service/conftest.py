@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import time
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -23,6 +24,12 @@ from service.synthetic import Pothole, RoadScene, road_frame, road_scene
 from tests.service.vlm_stub import Stub, stub_app
 
 POTHOLE = Pothole(x=12.0, y=0.0, semi_x=1.0, semi_y=0.7, depth=0.08)
+API_KEY = "test-api-key-" + uuid.uuid4().hex
+FEED_KEY = "test-feed-key-" + uuid.uuid4().hex
+
+
+def bearer(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
 
 
 @dataclass
@@ -30,13 +37,21 @@ class LiveServer:
     url: str
     app: FastAPI
     client: httpx.Client
+    """Sends ``API_KEY``."""
 
 
 @pytest.fixture(scope="session")
 def live_server() -> Iterator[LiveServer]:
-    settings = Settings(devices="cpu,cpu", max_body_bytes=2 * 1024 * 1024, max_image_pixels=4_000_000)
+    """The service as deployed: keys set (``API_KEY``, and ``FEED_KEY`` to publish)."""
+    settings = Settings(
+        devices="cpu,cpu",
+        max_body_bytes=2 * 1024 * 1024,
+        max_image_pixels=4_000_000,
+        api_keys=API_KEY,
+        feed_keys=FEED_KEY,
+    )
     app = create_app(settings)
-    with serving_in_thread(app) as url, httpx.Client(base_url=url, timeout=30.0) as client:
+    with serving_in_thread(app) as url, httpx.Client(base_url=url, timeout=30.0, headers=bearer(API_KEY)) as client:
         yield LiveServer(url, app, client)
 
 

@@ -16,7 +16,7 @@ import pytest
 
 from service.core.dynamics import BikeParams
 from service.imaging import decode_png16, encode_depth_png
-from tests.service.conftest import POTHOLE, LiveServer, Sample
+from tests.service.conftest import API_KEY, POTHOLE, LiveServer, Sample, bearer
 
 
 def _form(sample: Sample, **fields: str) -> dict:
@@ -67,7 +67,7 @@ def test_32_concurrent_identical_misses_make_one_backend_call(live_server: LiveS
     before = _metric(live_server, "aras_batch_size_count", kind="reason")
 
     async def burst() -> list[httpx.Response]:
-        async with httpx.AsyncClient(base_url=live_server.url, timeout=30.0) as client:
+        async with httpx.AsyncClient(base_url=live_server.url, timeout=30.0, headers=bearer(API_KEY)) as client:
             return await asyncio.gather(
                 *(client.post("/reason", **_form(sample, scene_id=scene_id)) for _ in range(32))
             )

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, settings
 from schemathesis.config import SchemathesisConfig
 
 from service.server import openapi_document
-from tests.service.conftest import LiveServer
+from tests.service.conftest import API_KEY, FEED_KEY, LiveServer, bearer
 
 ROOT = Path(__file__).parents[2]
 SPEC = ROOT / "openapi" / "openapi.json"
@@ -29,7 +29,13 @@ def test_the_live_openapi_equals_the_checked_in_file(live_server: LiveServer):
 schema = schemathesis.openapi.from_path(SPEC, config=SchemathesisConfig.from_path(ROOT / "schemathesis.toml"))
 
 
+def _key(case: schemathesis.Case) -> str:
+    """The key of the scheme the operation declares (schemathesis also checks that it is refused without one)."""
+    schemes = {name for requirement in case.operation.definition.raw.get("security", []) for name in requirement}
+    return FEED_KEY if "feedKey" in schemes else API_KEY
+
+
 @schema.parametrize()
 @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_api_conforms_to_its_schema(case, live_server: LiveServer):
-    case.call_and_validate(base_url=live_server.url)
+    case.call_and_validate(base_url=live_server.url, headers=bearer(_key(case)))

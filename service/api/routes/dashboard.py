@@ -28,6 +28,10 @@ PAGES = {
     "app.js": "text/javascript; charset=utf-8",
     "style.css": "text/css; charset=utf-8",
 }
+PAGE_PATHS = frozenset({"/dashboard", "/dashboard/", *(f"/dashboard/{name}" for name in PAGES)})
+"""The page and its files, served without a key: they hold no data, and the page asks for the key itself."""
+FEED_ROUTE = ("POST", "/dashboard/feed")
+"""Publishing to the feed, which takes a feed key (ARAS_FEED_KEYS): what is posted is what the rider sees next."""
 Side = Annotated[int, Query(ge=1, le=16384, description="Pixels.")]
 
 
@@ -94,7 +98,7 @@ async def default_camera(
 
 
 @router.post(
-    "/dashboard/feed",
+    FEED_ROUTE[1],
     operation_id="dashboard_feed_publish",
     summary="Publish a closed-loop step for the dashboard to show (only the latest is kept)",
     response_model=FeedAck,

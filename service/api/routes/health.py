@@ -12,6 +12,10 @@ from service.api.schemas import Live, Ready
 
 router = APIRouter(tags=["health"])
 
+PUBLIC_PATHS = frozenset({"/livez", "/readyz"})
+"""Open even when keys are set: orchestrators probe them without a key."""
+METRICS_PATH = "/metrics"
+
 
 @router.get("/livez", operation_id="livez", summary="The process is up", response_model=Live)
 async def livez() -> Live:
@@ -42,7 +46,7 @@ async def readyz(services: ServicesDep) -> Ready:
 
 
 @router.get(
-    "/metrics",
+    METRICS_PATH,
     operation_id="metrics",
     summary="Prometheus metrics",
     response_class=Response,
