@@ -5,16 +5,19 @@ and ``bench overload``."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+from clients import credentials
 from clients.loadtest import ENDPOINTS
 from clients.loadtest.command import add_arguments as loadtest_arguments
 from service.runtime import tune_allocator
 
 if TYPE_CHECKING:
+    from clients.credentials import Credentials
     from clients.sim.loop import LoopSettings
 
 
@@ -64,12 +67,18 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _loop_settings(args: argparse.Namespace) -> LoopSettings:
+def _loop_settings(args: argparse.Namespace, keys: Credentials | None = None) -> LoopSettings:
     from clients.sim.loop import LoopSettings
 
     if args.riskmap_every < 1:
         raise SystemExit("aras: --riskmap-every must be >= 1")
-    return LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential)
+    settings = LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential)
+    return settings if keys is None else dataclasses.replace(settings, credentials=keys)
+
+
+def _keys(args: argparse.Namespace) -> Credentials:
+    """The keys given; for the services a run starts for itself (no --url), keys generated where none is given."""
+    return credentials.from_args(args, starts_service=not args.url)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,7 +87,8 @@ def _parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="the closed loop on paper scenario 1, three methods: rows and figures")
     demo.add_argument("--trials", type=int, default=2, help="per method (default: 2)")
     demo.add_argument("--out", default="demo-output", help="folder for results.json and the figures")
-    commands.add_parser("tour", help="call /reason, /riskmap and /plan once on a synthetic frame, print the answers")
+    tour = commands.add_parser("tour", help="call /reason, /riskmap and /plan once on a synthetic frame, print them")
+    credentials.add_arguments(tour)
     serve = commands.add_parser("serve", help="run the HTTP service (settings from ARAS_* environment variables)")
     serve.add_argument("--host", help="overrides ARAS_HOST")
     serve.add_argument("--port", type=int, help="overrides ARAS_PORT")
@@ -95,6 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument("--publish", action="store_true", help="post every step to the service's feed for /dashboard/")
+    credentials.add_arguments(sim, feed=True)
     _loop_arguments(sim)
     evaluation = commands.add_parser("eval", help="the paper's three scenarios x three methods, like its Table I")
     evaluation.add_argument("--trials", type=int, help="per scenario and method; default: each scenario's own")
@@ -109,6 +120,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     evaluation.add_argument("--out", default="eval-output", help="folder for results.json and the figures")
     evaluation.add_argument("--json", action="store_true", help="print one JSON object")
+    credentials.add_arguments(evaluation)
     _loop_arguments(evaluation, default_jobs=_EVAL_JOBS)
     perception = commands.add_parser("perception", help="segmenter IoU and reasoner recall on rendered ground truth")
     perception.add_argument("--trials", type=int, default=5, help="per scenario, at most its own count (default: 5)")
@@ -128,6 +140,7 @@ def _parser() -> argparse.ArgumentParser:
         carla.add_argument(f"--{kind}-blueprint", help=f"blueprint id shown for {kind} hazards (stock CARLA has none)")
     carla.add_argument("--out", help="also write results.json and the trajectory figure to this folder")
     carla.add_argument("--json", action="store_true", help="print one JSON object")
+    credentials.add_arguments(carla)
     loadtest_arguments(commands.add_parser("loadtest", help="open-loop load against a running service"))
     spec = commands.add_parser("openapi", help="write the service's OpenAPI document")
     spec.add_argument("--out", default="openapi/openapi.json", help="path, or - for stdout")
@@ -173,7 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "tour":
         from service.tour import main as tour
 
-        return tour()
+        api_key = credentials.from_args(args, starts_service=True).api_key
+        assert api_key is not None  # generated when not given
+        return tour(api_key)
     if args.command == "serve":
         from service.server import serve
 
@@ -187,7 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.trials,
             args.seed,
             args.url,
-            _loop_settings(args),
+            _loop_settings(args, _keys(args)),
             progress=not args.json,
             publish=args.publish,
             jobs=args.jobs,
@@ -205,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             scenarios=args.scenarios or PAPER_SCENARIOS,
             trials=args.trials,
             urls=args.url,
-            settings=_loop_settings(args),
+            settings=_loop_settings(args, _keys(args)),
             progress=not args.json,
             jobs=args.jobs,
             replicas=_replicas(args),

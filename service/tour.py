@@ -50,7 +50,8 @@ def _plan_summary(answer: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def run_demo() -> dict[str, Any]:
+def run_demo(api_key: str) -> dict[str, Any]:
+    """The tour against a service of its own that takes ``api_key``."""
     scene = road_scene([POTHOLE], noise_m=0.003)
     jpeg = encode_jpeg(road_frame(scene))
     intrinsics = {
@@ -67,7 +68,11 @@ def run_demo() -> dict[str, Any]:
             "depth": ("depth.png", encode_depth_png(scene.depth), "image/png"),
         }
 
-    with serving_in_thread(create_app(Settings())) as url, httpx.Client(base_url=url, timeout=60.0) as client:
+    headers = {"Authorization": f"Bearer {api_key}"}
+    with (
+        serving_in_thread(create_app(Settings(api_keys=api_key))) as url,
+        httpx.Client(base_url=url, timeout=60.0, headers=headers) as client,
+    ):
         reason_form = {"speed": form["speed"], "lean": form["lean"]}
         first = client.post("/reason", files={"image": files()["image"]}, data=reason_form).json()
         second = client.post("/reason", files={"image": files()["image"]}, data=reason_form).json()
@@ -124,6 +129,6 @@ def run_demo() -> dict[str, Any]:
     }
 
 
-def main() -> int:
-    print(json.dumps(run_demo(), indent=2))
+def main(api_key: str) -> int:
+    print(json.dumps(run_demo(api_key), indent=2))
     return 0

@@ -14,6 +14,7 @@ class StubRequest:
     path: str
     content_type: str
     body: bytes
+    authorization: str | None = None
 
     def json(self) -> object:
         return json.loads(self.body)
@@ -37,7 +38,8 @@ class StubService:
 
             def do_POST(self) -> None:
                 length = int(self.headers.get("Content-Length", "0"))
-                request = StubRequest(self.path, self.headers.get("Content-Type", ""), self.rfile.read(length))
+                content, kind = self.rfile.read(length), self.headers.get("Content-Type", "")
+                request = StubRequest(self.path, kind, content, self.headers["Authorization"])
                 stub.requests.append(request)
                 status, body = answer(request)
                 content = json.dumps(body).encode()

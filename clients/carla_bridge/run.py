@@ -12,6 +12,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from clients import credentials
 from clients.carla_bridge.environment import CarlaEnvironment, Stage
 from clients.carla_bridge.props import PropChoice
 from clients.carla_bridge.world import CarlaStage, CarlaUnavailableError, parse_spawn_point
@@ -66,13 +67,14 @@ def carla_command(args: argparse.Namespace) -> int:
         return 2
     scenario = load_scenario(args.scenario)
     props = PropChoice(args.pothole_blueprint, args.puddle_blueprint, args.gravel_blueprint)
-    settings = LoopSettings()
+    keys = credentials.from_args(args, starts_service=args.url is None)
+    settings = LoopSettings(credentials=keys)
     try:
         with CarlaStage(args.host, args.port, args.timeout, settings.dt_s, spawn_point) as stage:
             stage.require(props.blueprints(_hazard_kinds(scenario)))
             for kind in props.unshown(_hazard_kinds(scenario)):
                 print(f"aras carla: no blueprint for {kind} hazards: not shown in CARLA, still scored", file=sys.stderr)
-            with service_url(args.url) as base:
+            with service_url(args.url, keys) as base:
                 trials = args.trials if args.trials is not None else scenario.trials
                 report = run_carla(
                     scenario, args.scenario, args.method, trials, stage, base, props, settings, not args.json

@@ -57,7 +57,8 @@ class ServiceConnection:
     next request. It goes straight to the service: unlike httpx, it takes no proxy from the environment (a bike's
     computer talks to its service directly)."""
 
-    def __init__(self, base_url: str, timeout_s: float = 60.0) -> None:
+    def __init__(self, base_url: str, timeout_s: float = 60.0, headers: Mapping[str, str] | None = None) -> None:
+        """``headers`` go with every request (the API key's)."""
         parts = urlsplit(base_url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"the service URL must be http(s)://host[:port][/prefix], got {base_url!r}")
@@ -66,6 +67,7 @@ class ServiceConnection:
         self._prefix = parts.path.rstrip("/")
         self._base_url = base_url.rstrip("/")
         self._waiting: Pending | None = None
+        self._headers = dict(headers or {})
 
     def post_json(self, path: str, body: object) -> Any:
         return self.send_json(path, body).result()
@@ -93,7 +95,7 @@ class ServiceConnection:
         return pending
 
     def _request(self, pending: Pending) -> None:
-        headers = {"Content-Type": pending.content_type}
+        headers = {**self._headers, "Content-Type": pending.content_type}
         self._connection.request("POST", self._prefix + pending.path, pending.content, headers)
 
     def answer(self, pending: Pending) -> Any:

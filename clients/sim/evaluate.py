@@ -11,6 +11,7 @@ import cv2
 import httpx
 import numpy as np
 
+from clients.credentials import Credentials
 from clients.sim.loop import METHODS, LoopSettings, Method
 from clients.sim.run import drive_cells, service_url, service_urls, sim_report
 from clients.sim.scenario import Scenario, load_scenario
@@ -137,17 +138,23 @@ def evaluate_and_write(
 ) -> tuple[dict[str, object], list[Path]]:
     """``run_eval``, then the results JSON, trajectory figures and triptychs, all against the same services (the
     triptychs' maps from the first)."""
-    with service_urls(urls, replicas) as bases:
+    with service_urls(urls, replicas, settings.credentials) as bases:
         report = run_eval(scenarios, methods, trials, bases, settings, progress, jobs)
-        written = write_results(report, out_dir) + write_triptych_figures(report, out_dir, bases[0])
+        triptychs = write_triptych_figures(report, out_dir, bases[0], settings.credentials)
+        written = write_results(report, out_dir) + triptychs
     return report, written
 
 
-def write_triptych_figures(report: dict[str, object], out_dir: Path, url: str | None = None) -> list[Path]:
+def write_triptych_figures(
+    report: dict[str, object], out_dir: Path, url: str | None = None, credentials: Credentials = Credentials()
+) -> list[Path]:
     """``triptych-<scenario>.png`` for the report's scenarios, the risk maps from the service at ``url`` (one started
     here on the embedded defaults unless given). Apart from ``write_results``, which also takes reports of runs in
     other worlds (CARLA), where the simulator's frames would not be what was driven."""
     entries: list[dict[str, object]] = report["entries"]  # type: ignore[assignment]
     paths = list(dict.fromkeys(str(e["path"]) for e in entries))
-    with service_url(url) as base, httpx.Client(base_url=base, timeout=60.0) as client:
+    with (
+        service_url(url, credentials) as base,
+        httpx.Client(base_url=base, timeout=60.0, headers=credentials.headers()) as client,
+    ):
         return write_triptychs(paths, out_dir, client)

@@ -11,11 +11,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from clients.credentials import Credentials
 from clients.sim.bike import BikeState, TruthBike
 from clients.sim.connection import Pending, ServiceConnection, Uploads
 from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
@@ -49,6 +50,8 @@ class LoopSettings:
     max_time_s: float = 20.0
     desired_speed_mps: float | None = None
     """The planner's v_max; None keeps the trial's start speed as the speed the rider wants."""
+    credentials: Credentials = field(default_factory=Credentials)
+    """The keys sent to the service (clients/credentials.py)."""
     route_lookahead_s: float = 3.0
     """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed
     (``Route.steering_goal``): the planner's default horizon, so that the rollouts that follow the bend end nearest
@@ -251,8 +254,8 @@ class ClosedLoop:
         self.on_step = on_step
         # A step's /riskmap and /plan are both in flight at once (the map of this frame while the plan of this
         # step), so each has a connection of its own.
-        self._maps = ServiceConnection(base_url)
-        self._plans = ServiceConnection(base_url)
+        self._maps = ServiceConnection(base_url, headers=settings.credentials.headers())
+        self._plans = ServiceConnection(base_url, headers=settings.credentials.headers())
 
     def __enter__(self) -> ClosedLoop:
         return self

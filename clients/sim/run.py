@@ -9,6 +9,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 
+from clients.credentials import Credentials
 from clients.sim.loop import LoopSettings, Method, TrialOutcome
 from clients.sim.metrics import aggregate
 from clients.sim.scenario import Scenario, load_scenario
@@ -16,23 +17,25 @@ from clients.sim.slots import job_slots
 
 
 @contextlib.contextmanager
-def service_url(url: str | None) -> Iterator[str]:
+def service_url(url: str | None, credentials: Credentials = Credentials()) -> Iterator[str]:
     """The given service, or one started as ``service_urls`` starts them."""
-    with service_urls([url] if url else []) as (base, *_):
+    with service_urls([url] if url else [], credentials=credentials) as (base, *_):
         yield base
 
 
 @contextlib.contextmanager
-def service_urls(urls: Sequence[str], replicas: int = 1) -> Iterator[list[str]]:
+def service_urls(
+    urls: Sequence[str], replicas: int = 1, credentials: Credentials = Credentials()
+) -> Iterator[list[str]]:
     """The given services, or ``replicas`` processes of ``aras serve`` on the embedded defaults started for the
-    run's duration: a bike's computer and the server are apart, and the simulator's rendering then shares no
-    interpreter lock with the service (nor do replicas with each other)."""
+    run's duration, taking ``credentials``' keys: a bike's computer and the server are apart, and the simulator's
+    rendering then shares no interpreter lock with the service (nor do replicas with each other)."""
     if urls:
         yield [url.rstrip("/") for url in urls]
         return
     from service.server import serving_replicas  # the app's modules load only when a service is started
 
-    with serving_replicas(replicas) as served:
+    with serving_replicas(replicas, credentials.service_env()) as served:
         yield [service.url for service in served]
 
 
@@ -56,7 +59,7 @@ def run_sim(
         scenario = scenario.model_copy(update={"seed": seed})
     count = trials if trials is not None else scenario.trials
     label = f"{scenario.name} {method}" if progress else None
-    with service_urls(urls, replicas) as bases:
+    with service_urls(urls, replicas, settings.credentials) as bases:
         outcomes = drive_trials(bases, scenario, method, count, jobs, settings, publish, label)
     return sim_report(scenario, scenario_path, method, outcomes)
 

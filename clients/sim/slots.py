@@ -45,7 +45,10 @@ class SlotDiedError(RuntimeError):
 
 def _closed_loop(stack: contextlib.ExitStack, base: str, settings: LoopSettings, publish: bool) -> ClosedLoop:
     """A slot's loop against ``base``, closed with ``stack``; with ``publish``, posting every step to its feed."""
-    publisher = FeedPublisher(stack.enter_context(httpx.Client(base_url=base, timeout=60.0))) if publish else None
+    feed = settings.credentials.feed_headers()
+    publisher = (
+        FeedPublisher(stack.enter_context(httpx.Client(base_url=base, timeout=60.0, headers=feed))) if publish else None
+    )
     return stack.enter_context(ClosedLoop(base, settings, on_step=publisher))
 
 

@@ -20,7 +20,7 @@ SCENARIO = str(Path(__file__).parents[2] / "clients" / "sim" / "scenarios" / "pa
 def _no_service(monkeypatch: pytest.MonkeyPatch) -> None:
     """CARLA is connected to first: a failed connection must never get as far as starting the service."""
 
-    def refuse(url: str | None) -> None:
+    def refuse(url: str | None, keys: object) -> None:
         raise AssertionError("the service was started before CARLA was reached")
 
     monkeypatch.setattr("clients.carla_bridge.run.service_url", refuse)

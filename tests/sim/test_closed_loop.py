@@ -15,6 +15,7 @@ import httpx
 import numpy as np
 import pytest
 
+from clients.credentials import Credentials
 from clients.sim.bike import BikeState
 from clients.sim.evaluate import run_eval, table, write_results
 from clients.sim.loop import (
@@ -245,6 +246,26 @@ def test_slot_processes_publish_every_step_to_the_feed(short_scenario: Path):
     feed = [request for request in stub.requests if request.path == "/dashboard/feed"]
     assert len(feed) == sum(outcome.record.steps for outcome in outcomes) > 0
     assert {post.json()["run"] for post in feed} == {"sim-short-paper-1-0", "sim-short-paper-1-1"}
+
+
+def test_slot_processes_send_the_api_key_and_publish_with_the_feed_key(short_scenario: Path):
+    settings = LoopSettings(max_time_s=0.5, credentials=Credentials("the-api-key", "the-feed-key"))
+    with StubService(_stub_service_with_details) as stub:
+        drive_cells([stub.url], [(load_scenario(short_scenario), "full", 2)], 2, settings, publish=True)
+    sent = {(request.path, request.authorization) for request in stub.requests}
+    assert sent == {
+        ("/riskmap", "Bearer the-api-key"),
+        ("/plan", "Bearer the-api-key"),
+        ("/dashboard/feed", "Bearer the-feed-key"),
+    }
+
+
+def test_a_service_started_for_a_run_takes_the_runs_keys_only():
+    keys = Credentials("started-api-key", "started-feed-key")
+    with service_urls([], credentials=keys) as (base,):
+        assert httpx.get(base + "/plan").status_code == 401
+        assert httpx.get(base + "/metrics", headers=keys.headers()).status_code == 200
+        assert httpx.get(base + "/metrics", headers=keys.feed_headers()).status_code == 401
 
 
 def test_a_trial_failing_in_a_slot_process_fails_the_run_saying_why(short_scenario: Path):
