@@ -2,6 +2,8 @@
 // It calls only public endpoints: /reason, /riskmap, /plan, /riskmap/{id}.png, /readyz, /metrics, and the
 // dashboard's own /dashboard/camera and /dashboard/feed/latest. ?api=http://host:8000 points it at a service other
 // than the one serving the page (that service then needs ARAS_CORS_ORIGINS to allow this page's origin).
+// A service with ARAS_API_KEYS answers 401 without a key: the page then asks for one, keeps it in sessionStorage
+// (this tab only, never in a URL) and sends it as Authorization: Bearer on every call.
 "use strict";
 
 const API = (new URLSearchParams(location.search).get("api") || new URL("..", location.href).href).replace(/\/+$/, "");
@@ -11,25 +13,62 @@ const NEAR_PLANE_M = 0.1; // as service/core/camera.py: nearer points are not pr
 const HEALTH_EVERY_MS = 2000;
 const WATCH_EVERY_MS = 200;
 const P50_ROUTES = ["/reason", "/riskmap", "/plan"];
+const KEY_ITEM = "aras.apiKey";
 
 const $ = (selector) => document.querySelector(selector);
 
-class ApiError extends Error {}
+class ApiError extends Error {
+  constructor(message, status) {
+    super(message);
+    this.status = status;
+  }
+}
 
-async function call(path, init) {
-  const response = await fetch(API + path, init);
+// ---- the API key ------------------------------------------------------------------------------------------------
+
+function askForKey(refused) {
+  $("#key-form").hidden = false;
+  $("#key-prompt").textContent = refused
+    ? "The service refused the API key; enter another."
+    : "This service needs an API key (ARAS_API_KEYS).";
+  $("#api-key").focus();
+}
+
+function saveKey(event) {
+  event.preventDefault(); // the form is never submitted: the key stays out of every URL and request body
+  const key = $("#api-key").value.trim();
+  if (!key) return;
+  sessionStorage.setItem(KEY_ITEM, key);
+  $("#api-key").value = "";
+  $("#key-form").hidden = true;
+  setStatus("API key saved for this tab");
+  refreshHealth();
+}
+
+async function call(path, init = {}) {
+  const key = sessionStorage.getItem(KEY_ITEM);
+  const headers = new Headers(init.headers);
+  if (key) headers.set("Authorization", `Bearer ${key}`);
+  const response = await fetch(API + path, { ...init, headers });
+  if (response.status === 401) askForKey(Boolean(key));
   if (!response.ok) {
     let detail = response.statusText;
     try {
       const body = await response.json();
       detail = body.error ? `${body.error.code}: ${body.error.message}` : JSON.stringify(body);
     } catch (_) { /* not JSON: keep the status text */ }
-    throw new ApiError(`${path} answered ${response.status} (${detail})`);
+    throw new ApiError(`${path} answered ${response.status} (${detail})`, response.status);
   }
   return response;
 }
 
 const json = async (path, init) => (await call(path, init)).json();
+
+/** The heat view of a risk map as an object URL: fetched with the key, which an <img src> could not send. */
+async function heatView(riskmapId) {
+  const response = await call(`/riskmap/${encodeURIComponent(riskmapId)}.png`);
+  return URL.createObjectURL(await response.blob());
+}
 
 function setStatus(text, kind = "info") {
   const status = $("#status");
@@ -165,7 +204,9 @@ async function show(view) {
   showReason(view.reason, view.segmenter, view.summary);
   showRoad(view.road);
   const image = $("#frame-image");
+  const previous = image.src;
   image.src = view.image;
+  if (previous.startsWith("blob:")) URL.revokeObjectURL(previous); // the watch view shows 5 a second
   try {
     await image.decode();
   } catch (_) {
@@ -224,7 +265,7 @@ async function analyse(event) {
       body: JSON.stringify(planRequest(speed, lean, goal, intrinsics, camera.extrinsics, riskmap.riskmap_id)),
     });
     await show({
-      image: `${API}/riskmap/${encodeURIComponent(riskmap.riskmap_id)}.png`,
+      image: await heatView(riskmap.riskmap_id),
       intrinsics,
       extrinsics: camera.extrinsics,
       plan,
@@ -262,11 +303,9 @@ let watching = false;
 let lastSeq = 0;
 let framesShown = 0;
 
-function feedView(entry) {
+async function feedView(entry) {
   return {
-    image: entry.riskmap_id
-      ? `${API}/riskmap/${encodeURIComponent(entry.riskmap_id)}.png`
-      : `data:image/jpeg;base64,${entry.frame_jpeg}`,
+    image: entry.riskmap_id ? await heatView(entry.riskmap_id) : `data:image/jpeg;base64,${entry.frame_jpeg}`,
     intrinsics: entry.intrinsics,
     extrinsics: entry.extrinsics,
     plan: entry.plan,
@@ -291,7 +330,7 @@ async function poll() {
       $("#feed-step").textContent = String(entry.step);
       $("#feed-state").textContent = `${entry.state.v.toFixed(1)} m/s, lean ${(entry.state.lean ?? 0).toFixed(3)} rad`;
       setStatus(`following: ${latest.published} steps published`);
-      await show(feedView(entry));
+      await show(await feedView(entry));
     } else if (!entry) {
       setStatus("waiting for aras sim --publish…");
     }
@@ -370,6 +409,10 @@ async function refreshHealth() {
       .map((route) => `${route} ${route in p50 ? (p50[route] * 1e3).toFixed(1) + " ms" : "–"}`)
       .join(" · ");
   } catch (error) {
+    if (error.status === 401) { // /readyz answered: only /metrics wants the key
+      $("#health-latency").textContent = "p50: needs the API key";
+      return;
+    }
     ready.dataset.status = "unreachable";
     ready.textContent = `unreachable (${error.message})`;
   }
@@ -378,6 +421,7 @@ async function refreshHealth() {
 // ---- start ------------------------------------------------------------------------------------------------------
 
 $("#upload-form").addEventListener("submit", analyse);
+$("#key-form").addEventListener("submit", saveKey);
 $("#tab-upload").addEventListener("click", () => selectTab(false));
 $("#tab-watch").addEventListener("click", () => selectTab(true));
 selectTab(new URLSearchParams(location.search).get("view") === "watch");

@@ -1,4 +1,5 @@
-"""A live service, Debian's chromium under Playwright, and a page on /dashboard/ for each test."""
+"""A live service with keys (as deployed), Debian's chromium under Playwright, and a page on /dashboard/ for each
+test."""
 
 from __future__ import annotations
 
@@ -9,11 +10,12 @@ from pathlib import Path
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, Page, expect, sync_playwright
 
 from service.app import create_app
 from service.server import serving_in_thread
 from service.settings import Settings
+from tests.service.conftest import API_KEY, FEED_KEY, bearer
 
 CHROMIUM = "/usr/bin/chromium"
 # Headless, and off the network: no QUIC, no first-run, background, component or sync traffic.
@@ -32,14 +34,27 @@ DOCS = Path(__file__).parents[2] / "docs"
 
 @pytest.fixture(scope="session")
 def service_url() -> Iterator[str]:
-    with serving_in_thread(create_app(Settings(devices="cpu"))) as url:
+    """Takes ``API_KEY``, and ``FEED_KEY`` to publish."""
+    with serving_in_thread(create_app(Settings(devices="cpu", api_keys=API_KEY, feed_keys=FEED_KEY))) as url:
         yield url
 
 
 @pytest.fixture(scope="session")
 def api(service_url: str) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=service_url, timeout=60.0) as client:
+    """Sends ``API_KEY``."""
+    with httpx.Client(base_url=service_url, timeout=60.0, headers=bearer(API_KEY)) as client:
         yield client
+
+
+def enter_key(page: Page) -> None:
+    """Type the API key in when the page asks for it, as a person would."""
+    form = page.locator("#key-form")
+    expect(form).to_be_visible(timeout=30_000)
+    page.fill("#api-key", API_KEY)
+    page.click("#save-key")
+    expect(form).to_be_hidden()
+    assert page.evaluate("() => sessionStorage.getItem('aras.apiKey')") == API_KEY
+    assert API_KEY not in page.url
 
 
 @pytest.fixture(scope="package")

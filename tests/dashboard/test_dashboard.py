@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -19,7 +20,8 @@ from playwright.sync_api import Page, expect
 from clients.sim.render import Renderer
 from clients.sim.scenario import load_scenario
 from service.imaging import encode_depth_png
-from tests.dashboard.conftest import screenshot
+from tests.dashboard.conftest import enter_key, screenshot
+from tests.service.conftest import API_KEY, FEED_KEY
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
 PAPER_1 = SCENARIOS / "paper-1-small-pothole-in-lane.json"
@@ -75,6 +77,7 @@ def test_an_uploaded_frame_shows_the_heat_overlay_trajectory_hazards_and_the_api
 ):
     image, depth = frame_files
     page.goto(f"{service_url}/dashboard")
+    enter_key(page)
     page.set_input_files("#image", str(image))
     page.fill("#speed", str(SPEED))
     page.fill("#lean", str(LEAN))
@@ -86,7 +89,7 @@ def test_an_uploaded_frame_shows_the_heat_overlay_trajectory_hazards_and_the_api
     expect(trajectory).not_to_have_attribute("data-points", "0", timeout=WAIT_MS)
     assert int(trajectory.get_attribute("data-visible")) > 0
     overlay = page.locator("#frame-image")
-    expect(overlay).to_have_attribute("src", re.compile(r"/riskmap/[^/]+\.png$"))
+    expect(overlay).to_have_attribute("src", re.compile(r"^blob:"))  # the heat view, fetched with the key
     assert overlay.evaluate("img => img.complete && img.naturalWidth") == 640
     expect(page.locator("#hazards tbody tr.hazard").filter(has_text="pothole").first).to_be_visible()
     expect(page.locator("#reasoner-model")).to_contain_text("heuristic")  # the embedded default, not a VLM
@@ -118,10 +121,14 @@ def short_scenario(tmp_path: Path) -> Path:
 
 def test_the_watch_view_follows_aras_sim_publish(page: Page, service_url: str, short_scenario: Path, tmp_path: Path):
     page.goto(f"{service_url}/dashboard/?view=watch")
+    enter_key(page)
     counter = page.locator("#frame-count")
     expect(counter).to_have_attribute("data-count", "0")
     command = [sys.executable, "-m", "service.cli", "sim", "--scenario", str(short_scenario), "--url", service_url]
-    sim = subprocess.Popen([*command, "--publish", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    keys = {"ARAS_API_KEY": API_KEY, "ARAS_FEED_KEY": FEED_KEY}  # from the environment: not in the process list
+    sim = subprocess.Popen(
+        [*command, "--publish", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, **keys}
+    )
     try:
         page.wait_for_function(
             "() => Number(document.querySelector('#frame-count').dataset.count) >= 1", timeout=WAIT_MS
@@ -140,6 +147,7 @@ def test_the_watch_view_follows_aras_sim_publish(page: Page, service_url: str, s
             sim.kill()
             sim.wait()
     assert sim.returncode == 0, err.decode()
+    assert API_KEY.encode() not in out + err and FEED_KEY.encode() not in out + err
     report = json.loads(out)
     assert report["trials"] == 1
     assert int(page.locator("#feed-step").inner_text()) > 0

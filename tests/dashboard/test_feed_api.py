@@ -14,6 +14,9 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.settings import Settings
+from tests.service.conftest import FEED_KEY, bearer
+
+PUBLISH = bearer(FEED_KEY)
 
 
 def _post(**changes: object) -> dict[str, object]:
@@ -45,8 +48,8 @@ def test_the_default_camera_refuses_bad_sizes(api: httpx.Client, params: dict[st
 
 
 def test_the_feed_keeps_the_latest_post_only(api: httpx.Client):
-    first = api.post("/dashboard/feed", json=_post(step=1)).json()["seq"]
-    second = api.post("/dashboard/feed", json=_post(step=2)).json()["seq"]
+    first = api.post("/dashboard/feed", json=_post(step=1), headers=PUBLISH).json()["seq"]
+    second = api.post("/dashboard/feed", json=_post(step=2), headers=PUBLISH).json()["seq"]
     latest = api.get("/dashboard/feed/latest").json()
     assert second == first + 1 and latest["published"] >= second
     assert latest["entry"]["seq"] == second and latest["entry"]["step"] == 2
@@ -68,13 +71,14 @@ def test_the_feed_keeps_the_latest_post_only(api: httpx.Client):
     ],
 )
 def test_the_feed_refuses_bad_posts(api: httpx.Client, changes: dict[str, object], field: str | None):
-    response = api.post("/dashboard/feed", json=_post(**changes))
+    response = api.post("/dashboard/feed", json=_post(**changes), headers=PUBLISH)
     assert response.status_code == 422
     assert field is None or response.json()["error"]["field"] == field
 
 
 def test_the_feed_wants_json(api: httpx.Client):
-    assert api.post("/dashboard/feed", content=b"step=1", headers={"content-type": "text/plain"}).status_code == 415
+    headers = PUBLISH | {"content-type": "text/plain"}
+    assert api.post("/dashboard/feed", content=b"step=1", headers=headers).status_code == 415
 
 
 def test_the_page_and_its_files_are_served(api: httpx.Client):
