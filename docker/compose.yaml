@@ -3,7 +3,19 @@
 #   docker compose -f docker/compose.yaml up -d --build                            # http://localhost:8000
 #   docker compose -f docker/compose.yaml up -d --scale aras=5                     # more (or fewer) replicas
 #   docker compose -f docker/compose.yaml --env-file docker/vlm.env up -d --build  # + Qwen2.5-VL-3B on a GPU
+# The keys and the Redis password come from the shell that runs compose (README, "Authentication"):
+#   export ARAS_API_KEYS=$(openssl rand -hex 32) ARAS_FEED_KEYS=$(openssl rand -hex 32) \
+#     ARAS_REDIS_PASSWORD=$(openssl rand -hex 32)
 name: aras
+
+# Mounted as files under /run/secrets/, never written in this file or an image.
+secrets:
+  api_keys:
+    environment: ARAS_API_KEYS
+  feed_keys:
+    environment: ARAS_FEED_KEYS
+  redis_password:
+    environment: ARAS_REDIS_PASSWORD
 
 services:
   aras:
@@ -13,8 +25,13 @@ services:
     image: aras:cpu
     deploy:
       replicas: 3
+    secrets: [api_keys, feed_keys]
     environment:
-      ARAS_REDIS_URL: redis://redis:6379/0
+      # Every endpoint but /livez and /readyz needs one of these keys; publishing to the dashboard feed a feed key.
+      ARAS_API_KEYS: "@/run/secrets/api_keys"
+      ARAS_FEED_KEYS: "@/run/secrets/feed_keys"
+      # Hex (openssl rand -hex) needs no escaping in a URL; compose stops with this message when it is not set.
+      ARAS_REDIS_URL: redis://:${ARAS_REDIS_PASSWORD:?export ARAS_REDIS_PASSWORD (README, Authentication)}@redis:6379/0
       # Workers per replica; the default (one per CPU core) would count the host's cores in every replica.
       ARAS_DEVICES: ${ARAS_DEVICES:-cpu,cpu}
       # heuristic: the embedded classical CV (not a VLM). docker/vlm.env sets openai, pointing at the vllm service.
@@ -55,19 +72,18 @@ services:
 
   redis:
     image: redis:7.4-alpine
-    # A cache, not a database: bounded memory, least recently used keys evicted first, nothing written to disk.
+    secrets: [redis_password]
+    # A cache, not a database: bounded memory, least recently used keys evicted first, nothing written to disk. The
+    # password is read from the secret's file at start; through the image's entrypoint, which drops root for redis.
     command:
-      - redis-server
-      - --maxmemory
-      - ${ARAS_REDIS_MAXMEMORY:-512mb}
-      - --maxmemory-policy
-      - allkeys-lru
-      - --save
-      - ""
-      - --appendonly
-      - "no"
+      - sh
+      - -c
+      - >-
+        exec docker-entrypoint.sh redis-server --requirepass "$$(cat /run/secrets/redis_password)"
+        --maxmemory ${ARAS_REDIS_MAXMEMORY:-512mb} --maxmemory-policy allkeys-lru --save "" --appendonly no
     healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
+      # REDISCLI_AUTH: redis-cli's password, kept off its command line.
+      test: ["CMD-SHELL", "REDISCLI_AUTH=\"$$(cat /run/secrets/redis_password)\" redis-cli ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 5

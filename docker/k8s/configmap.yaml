@@ -1,4 +1,5 @@
-# The service's settings (README, "Settings"): every key is an ARAS_* variable, read by each replica at start.
+# The service's settings (README, "Settings"): every key is an ARAS_* variable, read by each replica at start. The
+# keys and ARAS_REDIS_URL (it holds Redis' password) are set from Secrets in deployment.yaml.
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -9,7 +10,6 @@ data:
   ARAS_HOST: "0.0.0.0"
   ARAS_PORT: "8000"
   ARAS_DEVICES: "cuda:0"
-  ARAS_REDIS_URL: "redis://aras-redis:6379/0"
   ARAS_SEGMENTER: "grounded-sam"
   ARAS_GDINO_PATH: "/models/grounding-dino-tiny"
   ARAS_SAM_PATH: "/models/sam-vit-base"

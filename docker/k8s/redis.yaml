@@ -22,7 +22,30 @@ spec:
       containers:
         - name: redis
           image: redis:7.4-alpine
-          args: ["--maxmemory", "512mb", "--maxmemory-policy", "allkeys-lru", "--save", "", "--appendonly", "no"]
+          # $(REDIS_PASSWORD) is expanded by Kubernetes from the aras-redis Secret (deployment.yaml says how to make it).
+          args:
+            - --requirepass
+            - $(REDIS_PASSWORD)
+            - --maxmemory
+            - 512mb
+            - --maxmemory-policy
+            - allkeys-lru
+            - --save
+            - ""
+            - --appendonly
+            - "no"
+          env:
+            - name: REDIS_PASSWORD
+              valueFrom:
+                secretKeyRef:
+                  name: aras-redis
+                  key: password
+            # redis-cli's password (the readiness probe's), kept off its command line.
+            - name: REDISCLI_AUTH
+              valueFrom:
+                secretKeyRef:
+                  name: aras-redis
+                  key: password
           ports:
             - name: redis
               containerPort: 6379

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -16,7 +17,9 @@ import yaml
 from tests.deploy.files import DOCKER, DOCKERFILES, REPO, dockerfile_env, settings_from_env
 
 SCHEMA = json.loads((REPO / "tests/deploy/schemas/compose-spec.json").read_text())
-_VARIABLE = re.compile(r"\$\{(\w+)(?::?-([^}]*))?\}")
+_VARIABLE = re.compile(r"\$\{(\w+)(?::?([-?])([^}]*))?\}")
+CALLER = {"ARAS_API_KEYS": "api-key-1", "ARAS_FEED_KEYS": "feed-key-1", "ARAS_REDIS_PASSWORD": "0123abcd"}
+"""What the shell that runs compose exports (README, Authentication)."""
 
 
 def env_file(name: str) -> dict[str, str]:
@@ -25,15 +28,23 @@ def env_file(name: str) -> dict[str, str]:
 
 
 def interpolate(node: Any, variables: dict[str, str]) -> Any:
-    """Compose's ${NAME}, ${NAME:-default} and ${NAME-default} in every string value, from `variables`."""
+    """Compose's ${NAME}, ${NAME:-default}, ${NAME-default} and ${NAME:?error} in every string value, from
+    `variables` ($$ is a literal $)."""
     if isinstance(node, dict):
         return {key: interpolate(value, variables) for key, value in node.items()}
     if isinstance(node, list):
         return [interpolate(value, variables) for value in node]
     if isinstance(node, str):
-        done = _VARIABLE.sub(lambda match: variables.get(match.group(1), match.group(2) or ""), node)
+
+        def value(match: re.Match[str]) -> str:
+            name, kind, text = match.groups()
+            if kind == "?" and name not in variables:
+                raise ValueError(f"compose stops: {text}")
+            return variables.get(name, text if kind == "-" else "")
+
+        done = _VARIABLE.sub(value, node.replace("$$", "\0"))
         assert "$" not in done, f"interpolation this test does not know: {node!r}"
-        return done
+        return done.replace("\0", "$")
     return node
 
 
@@ -46,7 +57,7 @@ def project(variables: dict[str, str]) -> dict[str, Any]:
     return document
 
 
-VARIANTS = {"defaults": {}, "vlm.env": env_file("vlm.env")}
+VARIANTS = {"defaults": CALLER, "vlm.env": CALLER | env_file("vlm.env")}
 
 
 @pytest.fixture(params=list(VARIANTS), ids=str)
@@ -61,7 +72,7 @@ def test_the_compose_file_matches_the_compose_specification(stack: dict[str, Any
 
 def test_the_schema_catches_a_typo() -> None:
     """The vendored schema is strict: a misspelt key is an error, not silently ignored."""
-    stack = project({})
+    stack = project(CALLER)
     stack["services"]["aras"]["healthchek"] = stack["services"]["aras"].pop("healthcheck")
     assert not jsonschema.Draft7Validator(SCHEMA).is_valid(stack)
 
@@ -92,19 +103,63 @@ def test_the_replicas_scale_behind_nginx(stack: dict[str, Any]) -> None:
     assert mounted == {"./nginx.conf"}  # relative to docker/, where it is
 
 
+def _redis_command(stack: dict[str, Any]) -> list[str]:
+    shell, flag, script = stack["services"]["redis"]["command"]
+    assert (shell, flag) == ("sh", "-c")
+    command = shlex.split(script)
+    assert command[:3] == ["exec", "docker-entrypoint.sh", "redis-server"]  # the entrypoint drops root for redis
+    return command
+
+
 def test_redis_is_a_bounded_lru_cache_the_replicas_point_at(stack: dict[str, Any]) -> None:
-    command = stack["services"]["redis"]["command"]
+    command = _redis_command(stack)
     assert command[command.index("--maxmemory-policy") + 1] == "allkeys-lru"
     assert re.fullmatch(r"\d+[kmg]b", command[command.index("--maxmemory") + 1])
     url = urlsplit(stack["services"]["aras"]["environment"]["ARAS_REDIS_URL"])
     assert (url.hostname, url.port) == ("redis", 6379)
 
 
+def test_redis_asks_for_the_password_the_replicas_send(stack: dict[str, Any]) -> None:
+    services, secrets = stack["services"], stack["secrets"]
+    command = _redis_command(stack)
+    assert command[command.index("--requirepass") + 1] == "$(cat /run/secrets/redis_password)"
+    assert services["redis"]["secrets"] == ["redis_password"]
+    assert secrets["redis_password"] == {"environment": "ARAS_REDIS_PASSWORD"}
+    assert "/run/secrets/redis_password" in " ".join(services["redis"]["healthcheck"]["test"])  # ping with it
+    url = urlsplit(services["aras"]["environment"]["ARAS_REDIS_URL"])
+    assert url.password == CALLER["ARAS_REDIS_PASSWORD"]
+
+
+def test_compose_stops_without_a_redis_password() -> None:
+    with pytest.raises(ValueError, match="export ARAS_REDIS_PASSWORD"):
+        project({name: value for name, value in CALLER.items() if name != "ARAS_REDIS_PASSWORD"})
+
+
+def test_the_replicas_take_their_keys_from_secrets(stack: dict[str, Any]) -> None:
+    aras, secrets = stack["services"]["aras"], stack["secrets"]
+    settings = settings_from_env(aras["environment"])
+    for setting, value, variable in (
+        ("ARAS_API_KEYS", settings.api_keys, "ARAS_API_KEYS"),
+        ("ARAS_FEED_KEYS", settings.feed_keys, "ARAS_FEED_KEYS"),
+    ):
+        assert value is not None, setting
+        mounted = value.get_secret_value()
+        name = mounted.removeprefix("@/run/secrets/")  # compose mounts a service's secrets there
+        assert name in aras["secrets"] and secrets[name] == {"environment": variable}
+
+
 def test_the_replicas_settings_are_valid_and_hold_no_secret(stack: dict[str, Any]) -> None:
     environment = stack["services"]["aras"]["environment"]
     settings_from_env(environment)
-    secrets = {name: value for name, value in environment.items() if re.search("KEY|TOKEN|SECRET|PASSWORD", name)}
-    assert secrets == {"ARAS_OPENAI_API_KEY": None}  # passed through from the caller's environment, never written
+    raw = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]["aras"]["environment"]
+    secrets = {name: value for name, value in raw.items() if re.search("KEY|TOKEN|SECRET|PASSWORD", name)}
+    # Passed through from the caller's environment, or files of secrets: never a value written here.
+    assert secrets == {
+        "ARAS_OPENAI_API_KEY": None,
+        "ARAS_API_KEYS": "@/run/secrets/api_keys",
+        "ARAS_FEED_KEYS": "@/run/secrets/feed_keys",
+    }
+    assert re.fullmatch(r"redis://:\$\{ARAS_REDIS_PASSWORD:\?[^}]+\}@redis:6379/0", raw["ARAS_REDIS_URL"])
 
 
 def test_without_the_profile_the_embedded_reasoner_serves() -> None:

@@ -4,6 +4,7 @@ replica, settings that the service accepts, and names that point at each other."
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -31,6 +32,22 @@ def resources() -> dict[tuple[str, str], dict[str, Any]]:
 def container(deployment: dict[str, Any]) -> dict[str, Any]:
     (only,) = deployment["spec"]["template"]["spec"]["containers"]
     return only
+
+
+def env(container: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """name → the container's env entry."""
+    return {entry["name"]: entry for entry in container.get("env", [])}
+
+
+def by_name(entries: list[dict[str, Any]], name: str) -> dict[str, Any]:
+    (entry,) = [entry for entry in entries if entry["name"] == name]
+    return entry
+
+
+def secret_ref(entry: dict[str, Any]) -> tuple[str, str]:
+    assert "value" not in entry, entry["name"]
+    reference = entry["valueFrom"]["secretKeyRef"]
+    return reference["name"], reference["key"]
 
 
 @pytest.mark.parametrize("version", [OLDEST, kubernetes_validate.latest_version()])
@@ -70,32 +87,64 @@ def test_the_settings_are_valid_and_wired_to_what_is_deployed() -> None:
     assert pod["enableServiceLinks"] is False
     (source,) = aras["envFrom"]
     settings_data = manifests[("ConfigMap", source["configMapRef"]["name"])]["data"]
-    settings = settings_from_env(settings_data)
+    # The container's own values override the ConfigMap's; $(REDIS_PASSWORD) as Kubernetes expands it.
+    values = {name: e["value"] for name, e in env(aras).items() if name.startswith("ARAS_") and "value" in e}
+    values = {name: value.replace("$(REDIS_PASSWORD)", "0123abcd") for name, value in values.items()}
+    settings = settings_from_env(settings_data | values)
     assert settings.port == aras["ports"][0]["containerPort"]
     assert settings.host == "0.0.0.0"
     assert settings.segmenter == "grounded-sam" and settings.depth == "depth-anything"
 
-    (volume,) = pod["volumes"]
+    volume = by_name(pod["volumes"], "models")
     assert ("PersistentVolumeClaim", volume["persistentVolumeClaim"]["claimName"]) in manifests
-    (mount,) = aras["volumeMounts"]
+    mount = by_name(aras["volumeMounts"], "models")
     assert mount["readOnly"] and all(
         path.startswith(mount["mountPath"] + "/")
         for path in (settings.gdino_path, settings.sam_path, settings.depth_model_path)
     )
 
     redis = urlsplit(settings.redis_url.get_secret_value() if settings.redis_url else "")
+    assert redis.password == "0123abcd"
     service = manifests[("Service", redis.hostname)]
     assert redis.port in [port["port"] for port in service["spec"]["ports"]]
     assert service["spec"]["selector"] == manifests[("Deployment", redis.hostname)]["spec"]["selector"]["matchLabels"]
 
 
-def test_the_api_key_is_a_secret_reference_never_a_value() -> None:
+def test_the_secrets_are_references_never_values() -> None:
     manifests = resources()
-    (key,) = container(manifests[("Deployment", "aras")])["env"]
-    assert key["name"] == "ARAS_OPENAI_API_KEY" and "value" not in key
-    assert key["valueFrom"]["secretKeyRef"]["optional"] is True  # the embedded reasoner needs none
-    assert not [kind for kind, _ in manifests if kind == "Secret"]
-    assert not [name for name in manifests[("ConfigMap", "aras-settings")]["data"] if "KEY" in name]
+    aras = container(manifests[("Deployment", "aras")])
+    variables = env(aras)
+    assert secret_ref(variables["ARAS_OPENAI_API_KEY"]) == ("aras-openai", "api-key")
+    assert variables["ARAS_OPENAI_API_KEY"]["valueFrom"]["secretKeyRef"]["optional"] is True  # embedded: none
+    assert not [kind for kind, _ in manifests if kind == "Secret"]  # made with kubectl, never in the manifests
+    data = manifests[("ConfigMap", "aras-settings")]["data"]
+    assert not [name for name in data if re.search("KEY|PASSWORD|REDIS_URL", name)]
+
+
+def test_the_replicas_api_keys_are_files_of_a_secret() -> None:
+    deployment = resources()[("Deployment", "aras")]
+    pod, aras = deployment["spec"]["template"]["spec"], container(deployment)
+    volume = by_name(pod["volumes"], "keys")
+    mount = by_name(aras["volumeMounts"], "keys")
+    assert volume["secret"]["secretName"] == "aras-keys" and mount["readOnly"]
+    for setting, key in (("ARAS_API_KEYS", "api-keys"), ("ARAS_FEED_KEYS", "feed-keys")):
+        assert env(aras)[setting]["value"] == f"@{mount['mountPath']}/{key}"
+
+
+def test_redis_asks_for_the_password_from_the_secret_the_replicas_send() -> None:
+    manifests = resources()
+    aras = env(container(manifests[("Deployment", "aras")]))
+    redis = container(manifests[("Deployment", "aras-redis")])
+    names = list(aras)
+    # Kubernetes expands $(REDIS_PASSWORD) only from a variable defined before the one that uses it.
+    assert names.index("REDIS_PASSWORD") < names.index("ARAS_REDIS_URL")
+    assert "$(REDIS_PASSWORD)@" in aras["ARAS_REDIS_URL"]["value"]
+    assert secret_ref(aras["REDIS_PASSWORD"]) == ("aras-redis", "password")
+    args = redis["args"]
+    assert args[args.index("--requirepass") + 1] == "$(REDIS_PASSWORD)"
+    assert secret_ref(env(redis)["REDIS_PASSWORD"]) == ("aras-redis", "password")
+    assert secret_ref(env(redis)["REDISCLI_AUTH"]) == ("aras-redis", "password")  # the probe's redis-cli
+    assert redis["readinessProbe"]["exec"]["command"] == ["redis-cli", "ping"]
 
 
 def test_the_service_selects_the_replicas_and_redis_is_a_bounded_lru_cache() -> None:
