@@ -47,4 +47,10 @@ def from_args(args: argparse.Namespace, starts_service: bool = False) -> Credent
     )
     if not starts_service:
         return given
-    return Credentials(given.api_key or secrets.token_urlsafe(32), given.feed_key or secrets.token_urlsafe(32))
+    fresh = generated()
+    return Credentials(given.api_key or fresh.api_key, given.feed_key or fresh.feed_key)
+
+
+def generated() -> Credentials:
+    """New random keys, for a service started for one run."""
+    return Credentials(secrets.token_urlsafe(32), secrets.token_urlsafe(32))

@@ -154,7 +154,9 @@ def serving_in_process(url: str | None = None, env: Mapping[str, str] | None = N
 def serving_replicas(count: int, env: Mapping[str, str] | None = None, nice: int = 0) -> Iterator[list[Served]]:
     """``count`` processes of ``aras serve``, as ``serving_in_process`` starts one, each on its own port: replicas
     that share no interpreter lock. They start side by side; yields once every one is ready."""
-    environment = {**os.environ, "ARAS_LOG_LEVEL": "warning", **(env or {})}
+    # Keys exported in the caller's shell are not inherited: a service started for a run takes the keys it is given.
+    inherited = {name: value for name, value in os.environ.items() if name not in ("ARAS_API_KEYS", "ARAS_FEED_KEYS")}
+    environment = {**inherited, "ARAS_LOG_LEVEL": "warning", **(env or {})}
     lower = (lambda: os.nice(nice)) if nice else None
     started: list[tuple[subprocess.Popen[bytes], str]] = []
     try:

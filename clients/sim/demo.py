@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from clients.credentials import generated
 from clients.sim.evaluate import PAPER_SCENARIOS, evaluate_and_write, table
-from clients.sim.loop import METHODS
+from clients.sim.loop import METHODS, LoopSettings
 from clients.sim.run import print_summary
 
 DEMO_TRIALS = 2
@@ -25,7 +26,8 @@ def run_demo(
         "(heuristic-cv reasoner and classical-cv segmenter: classical computer vision, not a VLM)",
         flush=True,
     )
-    report, written = evaluate_and_write(out_dir, [scenario], METHODS, trials, progress=True)
+    settings = LoopSettings(credentials=generated())  # for the service the demo starts for itself
+    report, written = evaluate_and_write(out_dir, [scenario], METHODS, trials, settings=settings, progress=True)
     for entry in report["entries"]:  # type: ignore[union-attr]
         print_summary(entry, as_json=False)
     print(table(report))

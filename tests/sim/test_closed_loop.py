@@ -260,12 +260,14 @@ def test_slot_processes_send_the_api_key_and_publish_with_the_feed_key(short_sce
     }
 
 
-def test_a_service_started_for_a_run_takes_the_runs_keys_only():
+def test_a_service_started_for_a_run_takes_the_runs_keys_only(monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setenv("ARAS_API_KEYS", "exported-in-the-shell")  # not inherited by the service started
     keys = Credentials("started-api-key", "started-feed-key")
     with service_urls([], credentials=keys) as (base,):
         assert httpx.get(base + "/plan").status_code == 401
         assert httpx.get(base + "/metrics", headers=keys.headers()).status_code == 200
-        assert httpx.get(base + "/metrics", headers=keys.feed_headers()).status_code == 401
+        for other in (keys.feed_headers(), {"Authorization": "Bearer exported-in-the-shell"}):
+            assert httpx.get(base + "/metrics", headers=other).status_code == 401
 
 
 def test_a_trial_failing_in_a_slot_process_fails_the_run_saying_why(short_scenario: Path):
