@@ -56,16 +56,19 @@ class AuthMiddleware:
         self.app, self.policy, self.api_keys, self.feed_keys = app, policy, api_keys, feed_keys
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        refusal = self._refusal(scope) if scope["type"] == "http" else None
+        refusal = self._refusal(scope) if scope["type"] in ("http", "websocket") else None
         if refusal is None:
             await self.app(scope, receive, send)
+            return
+        if scope["type"] == "websocket":  # none is served today; one added later is guarded all the same
+            await send({"type": "websocket.close", "code": 1008})  # policy violation
             return
         status, code, message = refusal
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
         await error_response(status, code, message, "authorization", headers)(scope, receive, send)
 
     def _refusal(self, scope: Scope) -> tuple[int, str, str] | None:
-        access = self.policy.access(scope["method"], scope["path"])
+        access = self.policy.access(scope.get("method", "GET"), scope["path"])
         if access == "open" or not (self.api_keys or self.feed_keys):
             return None
         wanted = self.feed_keys if access == "feed" else self.api_keys

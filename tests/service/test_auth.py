@@ -16,6 +16,8 @@ from urllib.parse import urlsplit
 import httpx
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
 
 from service.api.keys import KeyConfigError
 from service.app import create_app
@@ -134,6 +136,14 @@ def test_a_caller_without_a_key_is_refused_before_its_body_is_read(live_server: 
 def test_an_unknown_path_without_a_key_is_a_401_not_a_404(live_server: LiveServer):
     _assert_refused(httpx.get(live_server.url + "/no-such-route"))
     assert live_server.client.get("/no-such-route").status_code == 404
+
+
+def test_a_websocket_without_a_key_is_closed():
+    # In process: uvicorn here has no websocket library to upgrade a real connection with.
+    app = create_app(Settings(devices="cpu", api_keys=API_KEY))
+    with TestClient(app) as client, pytest.raises(WebSocketDisconnect) as closed, client.websocket_connect("/x"):
+        pass
+    assert closed.value.code == 1008
 
 
 def test_the_feed_takes_the_publish_key_and_refuses_an_api_key(live_server: LiveServer):
