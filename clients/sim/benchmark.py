@@ -41,7 +41,7 @@ def run_benchmark(
     seeds = HELD_OUT_SEEDS[:count]
     scenarios = [generate_scenario(seed) for seed in seeds]
     cells = [(scenario, method, trials) for scenario in scenarios for method in methods]
-    with service_urls(urls, replicas) as bases:
+    with service_urls(urls, replicas, settings.credentials) as bases:
         label = "aras eval --benchmark" if progress else None
         outcomes = drive_cells(bases, cells, jobs, settings, progress_label=label)
     by_method: dict[str, list[TrialOutcome]] = {method: [] for method in methods}

@@ -14,12 +14,13 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import cv2
 import numpy as np
 
+from clients.credentials import Credentials
 from clients.sim.attribution import SIGHTING_EVERY, Attribution, Sighting, attribute, map_coverage
 from clients.sim.bike import BikeState, TruthBike
 from clients.sim.connection import Pending, ServiceConnection, Uploads
@@ -72,6 +73,8 @@ class LoopSettings:
     """The planner's v_max; None keeps the trial's start speed as the speed the rider wants."""
     depth: DepthModel = "ideal"
     """What the bike's depth sensor reports (clients/sim/sensors.py): exact, a stereo pair's, or nothing."""
+    credentials: Credentials = field(default_factory=Credentials)
+    """The keys sent to the service (clients/credentials.py)."""
     route_lookahead_s: float = 3.0
     """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed
     (``Route.steering_goal``): the planner's default horizon, so that the rollouts that follow the bend end nearest
@@ -311,8 +314,8 @@ class ClosedLoop:
         self.on_step = on_step
         # A step's /riskmap and /plan are both in flight at once (the map of this frame while the plan of this
         # step), so each has a connection of its own.
-        self._maps = ServiceConnection(base_url)
-        self._plans = ServiceConnection(base_url)
+        self._maps = ServiceConnection(base_url, headers=settings.credentials.headers())
+        self._plans = ServiceConnection(base_url, headers=settings.credentials.headers())
 
     def __enter__(self) -> ClosedLoop:
         return self

@@ -12,6 +12,10 @@ from service.api.schemas import Live, Ready
 
 router = APIRouter(tags=["health"])
 
+PUBLIC_PATHS = frozenset({"/livez", "/readyz"})
+"""Open even when keys are set: orchestrators probe them without a key."""
+METRICS_PATH = "/metrics"
+
 
 @router.get("/livez", operation_id="livez", summary="The process is up", response_model=Live)
 async def livez() -> Live:
@@ -30,7 +34,7 @@ async def readyz(services: ServicesDep) -> Ready:
     cache_ok = await services.store.ping()
     if not services.pool.ready or not cache_ok:
         reasons = [] if services.pool.ready else [f"{status['alive']} of {len(status['workers'])} workers alive"]
-        reasons += [] if cache_ok else ["cache store unreachable"]
+        reasons += [] if cache_ok else [f"cache store: {services.store.describe()}"]
         raise ApiError(503, "not_ready", "not ready: " + "; ".join(reasons), None, {"Retry-After": "1"})
     return Ready(
         status="ready",
@@ -42,7 +46,7 @@ async def readyz(services: ServicesDep) -> Ready:
 
 
 @router.get(
-    "/metrics",
+    METRICS_PATH,
     operation_id="metrics",
     summary="Prometheus metrics",
     response_class=Response,
