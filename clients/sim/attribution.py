@@ -8,7 +8,8 @@ hazard it touched:
 * ``perception-miss``: that hazard was never on a risk map before the contact;
 * ``late``: it first appeared less than ``LATE_S`` of travel ahead (its distance then under ``LATE_S`` × speed);
 * ``planning``: it was on the map in time and was touched all the same;
-* ``no-map``: the method uses no risk map (plain DWA), so perception had no part in it.
+* ``no-map``: the method uses no risk map (plain DWA), so perception had no part in it;
+* ``unknown``: no frame's ground truth ever showed the hazard, as in a world without instance masks (CARLA here).
 
 Distances are along the road, from the bike's front to the hazard's nearest reach (``ahead_m``): what a rider
 would call "how far ahead". A hazard's detection range is that distance when it was first mapped.
@@ -31,7 +32,7 @@ SIGHTING_EVERY = 4
 MIN_PIXELS = 20
 COVER_SHARE = 0.25
 LATE_S = 1.0
-CAUSES = ("perception-miss", "late", "planning", "no-map")
+CAUSES = ("perception-miss", "late", "planning", "no-map", "unknown")
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,8 @@ def attribute(
     sighting, distance = mapped_at[index], first_mapped[index]
     if not uses_map:
         cause = "no-map"
+    elif not any(s.visible[index] for s in sightings):
+        cause = "unknown"
     elif sighting is None or sighting.t >= contact_t or distance is None:
         cause = "perception-miss"
     elif distance < LATE_S * sighting.speed:

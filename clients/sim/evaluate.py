@@ -66,7 +66,9 @@ def table(report: dict[str, object]) -> str:
     methods = list(dict.fromkeys(str(e["method"]) for e in entries))
     by_key = {(str(e["scenario"]), str(e["method"])): e for e in entries}
     header = "".join(f"{'ours / paper · ' + str(index + 1):>22}" for index in range(len(scenarios)))
-    lines = [f"{'metric':<22}{'method':<8}{header}"]
+    depths = sorted({str(e["depth"]) for e in entries})
+    lines = [f"depth sensor: {', '.join(depths)}; the paper's: CARLA's depth camera (ideal)"]
+    lines.append(f"{'metric':<22}{'method':<8}{header}")
     rows = (("success_rate", True), ("exposure_distance_m", False), ("clearance_m", False), ("off_road_rate", True))
     for metric, percent in rows:
         for method in methods:
@@ -77,6 +79,12 @@ def table(report: dict[str, object]) -> str:
                 theirs = paper[index] if index < len(paper) and scenario.startswith("paper-") else None
                 cells.append(f"{_cell(ours, percent) + ' / ' + _cell(theirs, percent):>22}")
             lines.append(f"{metric:<22}{method:<8}" + "".join(cells))
+    for method in methods:  # why trials failed: perception miss / late / planning (clients/sim/attribution.py)
+        cells = []
+        for scenario in scenarios:
+            causes: dict[str, int] = by_key[(scenario, method)]["failure_causes"]  # type: ignore[assignment]
+            cells.append(f"{causes['perception-miss']}/{causes['late']}/{causes['planning']}".rjust(22))
+        lines.append(f"{'fails miss/late/plan':<22}{method:<8}" + "".join(cells))
     return "\n".join(lines)
 
 

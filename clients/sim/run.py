@@ -135,4 +135,5 @@ def print_summary(report: dict[str, object], as_json: bool) -> None:
         f"{float(report['exposure_distance_m']):.2f} m, clearance {float(report['clearance_m']):.2f} m, off the "
         f"asphalt in {float(report['off_road_rate']):.0%} of trials, {float(report['control_hz']):.1f} steps/s"
         + (f"; failures: {causes}" if causes else "")
+        + (" [oracle: ground-truth masks, an upper bound, not a method]" if report["method"] == "oracle" else "")
     )

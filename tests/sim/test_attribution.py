@@ -51,12 +51,17 @@ def test_a_hazard_on_the_map_in_time_and_touched_all_the_same_is_planning():
     assert planning.cause == "planning" and planning.first_mapped_m == pytest.approx((28.0, 48.35))
 
 
+def test_a_hazard_no_frame_showed_in_ground_truth_is_unknown():
+    unseen = Sighting(t=1.0, x=10.0, y=0.0, speed=10.0, visible=(False, False), mapped=(False, False))
+    assert _attribute([unseen], contact=3.6).cause == "unknown"
+
+
 def test_plain_dwa_fails_for_no_map_and_a_clean_trial_has_no_cause():
     assert _attribute([], contact=3.6, uses_map=False).cause == "no-map"
     clean = _attribute([_seen_at(10.0, 1.0, True)], contact=None)
     assert (clean.cause, clean.hazard) == (None, None)
     summary = summarize([clean, _attribute([], contact=3.6)], [(POTHOLE, CONE), (POTHOLE, CONE)])
-    assert summary["failure_causes"] == {"perception-miss": 1, "late": 0, "planning": 0, "no-map": 0}
+    assert summary["failure_causes"] == {"perception-miss": 0, "late": 0, "planning": 0, "no-map": 0, "unknown": 1}
     assert summary["detection_range_m"] == {"pothole": 28.0, "traffic cone": None}
     assert summary["mapped_rate"] == {"pothole": 0.5, "traffic cone": 0.0}
 
@@ -92,13 +97,14 @@ def test_the_oracle_passes_the_puddle_the_full_method_rides_into():
 
 
 def test_aras_eval_benchmark_runs_the_held_out_scenarios_and_prints_one_table(tmp_path, capsys):
-    assert main(["eval", "--benchmark", "--count", "1", "--jobs", "1", "--out", str(tmp_path)]) == 0
+    assert main(["eval", "--benchmark", "--count", "2", "--jobs", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "held-out seeds 10000-10000 (1 scenarios), 1 trial(s) each, depth sensor: ideal" in out
+    assert "held-out seeds 10000-10001 (2 scenarios), 1 trial(s) each, depth sensor: ideal" in out
     for method in ("dwa", "no-vlm", "full", "oracle"):
         assert f"\n{method} " in out
     report = json.loads((tmp_path / "benchmark-ideal.json").read_text())
     assert set(report["methods"]) == {"dwa", "no-vlm", "full", "oracle"}
     for summary in report["methods"].values():
-        assert summary["trials"] == 1 and sum(summary["failure_causes"].values()) == 1 - summary["success_rate"]
+        assert summary["trials"] == 2
+        assert sum(summary["failure_causes"].values()) == 2 * (1 - summary["success_rate"])
     assert report["methods"]["dwa"]["failure_causes"]["perception-miss"] == 0

@@ -159,6 +159,7 @@ def test_eval_writes_a_table_i_shaped_table_results_and_figures(short_scenario: 
     ]
     text = table(report)
     assert text.count("success_rate") == 2 and text.count("exposure_distance_m") == 2
+    assert text.startswith("depth sensor: ideal;")
     written = write_results(report, tmp_path)
     assert json.loads(written[0].read_text())["entries"][1]["method"] == "full"
     figure = cv2.imread(str(written[1]))
