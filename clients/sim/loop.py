@@ -1,9 +1,10 @@
 """The closed loop, over HTTP only: observe → /riskmap → /plan → rider → plant, step after step.
 
 The loop drives any ``Environment``: the simulator's own (``SimEnvironment``: the ray-cast camera and the truth
-bike) or another world with the same interface (the CARLA bridge). Nothing here reads ground truth for the
-methods: the service gets what a real bike has — the camera image, its depth, the camera, and the bike's own
-state. Ground truth (the hazards) is used only by the metrics, after the run.
+bike) or another world with the same interface (the CARLA bridge). No method but the oracle reads ground truth:
+the service gets what a real bike has — the camera image, its depth (as the depth sensor model reports it), the
+camera, and the bike's own state. Ground truth (the hazards, the frames' instance masks) is used by the metrics
+and the failure attribution, and by the oracle, which is a bound and not a method (``ALL_METHODS``).
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ class Environment(Protocol):
 
     goal: tuple[float, float]
     hazards: tuple[Hazard, ...]
-    """Ground truth, for the metrics only."""
+    """Ground truth, for the metrics and the attribution (and the oracle's labels)."""
     road: Road
     """The road, for the metrics, for where a trial ends, and for the route to the goal that a navigation unit
     would give (``Route``); the methods are not told where the asphalt ends."""
