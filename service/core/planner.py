@@ -19,7 +19,15 @@ from service.core.camera import Extrinsics, Intrinsics
 from service.core.critics import DEFAULT_CRITICS, Critic, RolloutBatch, Score
 from service.core.dynamics import BikeParams, Rollouts, simulate
 from service.core.errors import InputError, require_finite, require_finite_fields
-from service.core.risk_sampling import MARGIN_WEIGHTS, BodyPoint, body_points, grid_homography, sample_body_risk
+from service.core.ground_grid import GroundGrid, heading_bins
+from service.core.risk_sampling import (
+    MARGIN_WEIGHTS,
+    BodyPoint,
+    body_footprint,
+    body_points,
+    grid_homography,
+    sample_body_risk,
+)
 
 
 @dataclass(frozen=True)
@@ -225,13 +233,16 @@ class Planner:
         device: torch.device | str = "cpu",
         critics: Sequence[Critic] = DEFAULT_CRITICS,
         chunk: int | None = None,
+        exact_footprint: bool = False,
     ) -> None:
         """``chunk``: most requests planned in one vectorized call (default: ``CPU_CHUNK`` on a CPU, all of them
-        on a GPU)."""
+        on a GPU). ``exact_footprint``: sample the image at every body point of every waypoint (the reference the
+        tests hold the ground grid to) instead of one read a waypoint in the footprint-inflated ground grid."""
         self.bike = bike
         self.device = torch.device(device)
         self.critics = tuple(critics)
         self.chunk = chunk or (CPU_CHUNK if self.device.type == "cpu" else MAX_CHUNK)
+        self.exact_footprint = exact_footprint
 
     def plan(self, request: PlanRequest) -> PlanResult:
         return self.plan_batch([request])[0]
@@ -340,31 +351,10 @@ class Planner:
     def _batch(
         self, requests: Sequence[PlanRequest], start: torch.Tensor, rollouts: Rollouts, steer_rate: torch.Tensor
     ) -> RolloutBatch:
-        config, dtype, device = requests[0].config, torch.float32, self.device
+        dtype, device = torch.float32, self.device
         waypoint_risk = None
         if requests[0].risk_map is not None:
-            maps = torch.stack([torch.as_tensor(r.risk_map) for r in requests if r.risk_map is not None])
-            maps = maps.to(device, dtype)
-            height, width = maps.shape[-2:]
-            homography = torch.stack(
-                [
-                    grid_homography(
-                        r.intrinsics.tensor(device, torch.float64),
-                        r.extrinsics.tensor(device, torch.float64),
-                        height,
-                        width,
-                    )
-                    for r in requests
-                ]
-            ).to(dtype)
-            waypoint_risk = sample_body_risk(
-                maps.unsqueeze(1),
-                homography,
-                rollouts.x,
-                rollouts.y,
-                rollouts.yaw,
-                planned_body_points(self.bike, config),
-            )
+            waypoint_risk = (self._exact_risk if self.exact_footprint else self._grid_risk)(requests, rollouts)
         most = max((len(r.obstacles) for r in requests), default=0)
         obstacles = torch.zeros((len(requests), most, 3), dtype=dtype, device=device)
         obstacle_valid = torch.zeros((len(requests), most), dtype=torch.bool, device=device)
@@ -391,6 +381,46 @@ class Planner:
             ),
             steer_rate_limit=self.bike.steer_rate_limit(start[:, 3:4]),
         )
+
+    def _exact_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
+        """The reference: every body point projected into the image and sampled, at every waypoint."""
+        maps = torch.stack([torch.as_tensor(r.risk_map) for r in requests]).to(self.device, torch.float32)
+        height, width = maps.shape[-2:]
+        homography = torch.stack(
+            [
+                grid_homography(
+                    r.intrinsics.tensor(self.device, torch.float64),
+                    r.extrinsics.tensor(self.device, torch.float64),
+                    height,
+                    width,
+                )
+                for r in requests
+            ]
+        ).to(torch.float32)
+        body = planned_body_points(self.bike, requests[0].config)
+        return sample_body_risk(maps.unsqueeze(1), homography, rollouts.x, rollouts.y, rollouts.yaw, body)
+
+    def _grid_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
+        """One read a waypoint: each map warped onto the ground where its rollouts go, inflated by the body."""
+        footprint = body_footprint(
+            self.bike.length, self.bike.rear_overhang, self.bike.width, requests[0].config.margin_m
+        )
+        # The grid reaches past the waypoints as far as the footprint (and its margin) does, and a little more.
+        reach = (
+            max(footprint.front, footprint.rear)
+            + footprint.half_width
+            + max((r for r, _ in footprint.bands), default=0.0)
+        )
+        risks = []
+        for b, request in enumerate(requests):
+            x, y, yaw = rollouts.x[b], rollouts.y[b], rollouts.yaw[b]
+            risk_map = request.risk_map
+            cost = risk_map.detach().cpu().numpy() if isinstance(risk_map, torch.Tensor) else np.asarray(risk_map)
+            K, T_cw = request.intrinsics.matrix(), np.asarray(request.extrinsics.matrix)
+            grid = GroundGrid.covering(cost, K, T_cw, x, y, request.state.yaw, reach + 0.5)
+            inflated = grid.inflated(footprint, *heading_bins(yaw)).to(self.device)
+            risks.append(inflated.sample(x, y, yaw))
+        return torch.stack(risks)
 
     def _results(
         self,

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from service.core.camera import NEAR_PLANE_M, ground_homography
+from service.core.ground_grid import Footprint
 
 
 def grid_homography(K: torch.Tensor, T_cw: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -107,3 +108,12 @@ def body_points(
             offset = width / 2 + margin * (k + 1) / len(MARGIN_WEIGHTS)
             points += [(centre, side * offset, weight) for side in (-1.0, 1.0)]
     return points
+
+
+def body_footprint(length: float, rear_overhang: float, width: float, margin: float = 0.0) -> Footprint:
+    """The continuous footprint that ``body_points`` samples: the body's rectangle, and the margin's weighted
+    bands along its sides (``MARGIN_WEIGHTS``, at half the margin and the full margin)."""
+    bands = tuple(
+        (margin * (k + 1) / len(MARGIN_WEIGHTS), weight) for k, weight in enumerate(MARGIN_WEIGHTS) if margin > 0
+    )
+    return Footprint(rear_overhang, length - rear_overhang, width / 2, bands)

@@ -14,6 +14,8 @@ SCENE = road_scene([BLOB])
 HEIGHT, WIDTH = SCENE.depth.shape
 STATE = BikeState(x=0.0, y=0.0, yaw=0.0, v=10.0, steer=0.0)
 PLANNER = Planner()
+EXACT = Planner(exact_footprint=True)
+"""Samples every body point in the image, as the per-rollout reference loop does."""
 
 
 def _risk(weights: FusionWeights = FusionWeights()) -> torch.Tensor:
@@ -65,12 +67,13 @@ def test_the_risk_map_steers_around_a_blob_that_plain_dwa_drives_through():
 
 @pytest.mark.parametrize("steer_rate", [None, 0.05])
 def test_costs_match_the_per_rollout_reference_loop(steer_rate: float | None):
+    """The exact footprint sampler is the reference loop vectorized; the ground grid is held to it elsewhere."""
     obstacles = (Obstacle(30.0, 3.0, 1.0),)
     config = PlannerConfig(accel_samples=7, steer_rate_samples=9, random_samples=20, seed=3)
     state = BikeState(x=1.0, y=0.5, yaw=0.05, v=9.0, steer=0.01, lean=0.05, steer_rate=steer_rate)
     request = _request(_risk(), state=state, obstacles=obstacles, config=config)
-    result = PLANNER.plan(request)
-    accel, steer_rate = PLANNER.candidate_controls([request])
+    result = EXACT.plan(request)
+    accel, steer_rate = EXACT.candidate_controls([request])
     scores = [
         reference_score(PLANNER.bike, request, a, r)
         for a, r in zip(accel[0, :-1].tolist(), steer_rate[0, :-1].tolist())
