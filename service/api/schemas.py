@@ -224,6 +224,10 @@ class PlanBody(StrictModel):
     riskmap_id: str | None = Field(None, min_length=1, max_length=64, description="Absent: the plain DWA baseline.")
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=MAX_OBSTACLES)
     planner: PlannerOverrides | None = None
+    trajectory: bool = Field(
+        True,
+        description="false: the answer's trajectory is [] (most of its JSON), for a client that acts on (a, δ̇) only.",
+    )
 
 
 class TrajectoryPoint(ResponseModel):

@@ -14,10 +14,15 @@ class RiskMapNotFoundError(LookupError):
     pass
 
 
+DEFAULT_CONFIG = PlannerConfig()
+
+
 def planner_config(overrides: dict[str, object], weights: dict[str, float]) -> PlannerConfig:
-    """The defaults with a request's overrides applied; the core checks the bounds and names the field."""
-    base = PlannerConfig()
-    return replace(base, **overrides, weights=replace(base.weights, **weights))
+    """The defaults with a request's overrides applied; the core checks the bounds and names the field. Most
+    requests override nothing: they share the defaults, checked once (it is frozen)."""
+    if not overrides and not weights:
+        return DEFAULT_CONFIG
+    return replace(DEFAULT_CONFIG, **overrides, weights=replace(DEFAULT_CONFIG.weights, **weights))
 
 
 async def plan(

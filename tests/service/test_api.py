@@ -163,6 +163,12 @@ def test_plan_with_a_riskmap_id_returns_controls_within_the_bikes_limits(live_se
         "/plan", json=_plan_body(sample, planner={"accel_samples": 5, "steer_rate_samples": 7, "weights": {"goal": 2}})
     )
     assert overridden.json()["rollouts"] == 35
+    # A client that acts on (a, δ̇) only is spared the trajectory; the plan is the same.
+    bare = live_server.client.post("/plan", json=_plan_body(sample, riskmap_id=riskmap_id, trajectory=False)).json()
+    assert bare["trajectory"] == [] and (bare["a"], bare["delta_dot"]) == (
+        risk_aware.json()["a"],
+        risk_aware.json()["delta_dot"],
+    )
 
 
 def test_request_ids_are_echoed_or_made(live_server: LiveServer):

@@ -57,7 +57,9 @@ async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep
             terms=PlanCost(total=result.cost["total"], **result.terms),
             trajectory=[
                 TrajectoryPoint(x=p.x, y=p.y, yaw=p.yaw, v=p.v, steer=p.steer, lean=p.lean) for p in result.trajectory
-            ],
+            ]
+            if body.trajectory
+            else [],
             feasible=result.feasible,
             feasible_rollouts=result.feasible_rollouts,
             rollouts=result.rollouts,
