@@ -2,9 +2,10 @@
 
 Over HTTP (``aras serve`` in its own process unless ``--url``): /plan and /reason at concurrency 1, /riskmap on a
 simulator frame and on the synthetic one, 64 concurrent identical /reason misses against the reasoner's call
-count, and /plan's saturated throughput against /livez's through a bare keep-alive client. In this process,
-after the server is gone so they do not compete for the CPU: risk fusion alone, and 32 plans through a
-WorkerPool batched against one at a time.
+count, /plan's saturated throughput against /livez's through a bare keep-alive client, and /plan in an open loop
+at half that rate against its concurrency-1 p50. In this process, after the server is gone so they do not compete
+for the CPU: the planner against its per-rollout reference, risk fusion alone, and 32 plans through a WorkerPool
+batched against one at a time. Targets are ratios where absolute times vary between days on a shared machine.
 """
 
 from __future__ import annotations
@@ -25,10 +26,13 @@ from typing import Any
 import httpx
 import torch
 
-from clients.loadtest.payloads import LoadRequest, Payloads, render_shots
+from clients.loadtest.arrivals import poisson_schedule
+from clients.loadtest.payloads import LoadRequest, Payloads, render_shots, request_source
 from clients.loadtest.rawhttp import saturate, serialize
+from clients.loadtest.report import summarize
+from clients.loadtest.runner import client_for, run_open_loop, send
 from service.bench.http import median_ms
-from service.bench.planner import HEIGHT, WIDTH, benchmark_hazards, fusion_benchmark
+from service.bench.planner import CASES, HEIGHT, WIDTH, benchmark_hazards, fusion_benchmark, run_planner_benchmark
 from service.bench.served import metric_value
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.core.fusion import fuse_risk_map
@@ -138,6 +142,37 @@ def _saturation(url: str, payloads: Payloads, ids: list[str], connections: int, 
     )
 
 
+async def _open_loop(url: str, payloads: Payloads, ids: list[str], rate_rps: float, requests: int) -> list[Figure]:
+    """/plan at ``rate_rps`` (Poisson arrivals, latency from each request's intended send), against the same
+    client's concurrency-1 p50 (each request sent when the last has answered)."""
+    source = request_source("plan", payloads, ids)
+    async with client_for(url, None, 60.0) as client:
+        for index in range(20):  # warm-up
+            await send(client, source(index))
+        sequential = []
+        for index in range(requests):
+            started = time.perf_counter()
+            await send(client, source(index))
+            sequential.append(time.perf_counter() - started)
+        duration_s = max(3.0, requests / rate_rps)
+        tally = await run_open_loop(client, source, poisson_schedule(rate_rps, duration_s), rate_rps, 1e3)
+    report = summarize(tally)
+    c1 = statistics.median(sequential) * 1e3
+    detail = {
+        "offered_rps": round(rate_rps, 1),
+        "requests": report["requests"],
+        "open_loop_p50_ms": report["p50_ms"],
+        "open_loop_p99_ms": report["p99_ms"],
+        "concurrency_1_p50_ms": round(c1, 3),
+        "errors_by_class": report["errors_by_class"],
+    }
+    what = "/plan open loop at half the saturated /plan rate, {} over the concurrency-1 p50 (same client)"
+    return [
+        Figure("plan_open_loop_p50_ratio", what.format("p50"), report["p50_ms"] / c1, "ratio", 1.5, detail=detail),
+        Figure("plan_open_loop_p99_ratio", what.format("p99"), report["p99_ms"] / c1, "ratio", 4.0, detail=detail),
+    ]
+
+
 def _http_figures(url: str | None, requests: int, connections: int, saturate_s: float) -> list[Figure]:
     payloads = Payloads(render_shots(8))
     scene = road_scene([Pothole(x=11.0, y=0.0, semi_x=0.8, semi_y=0.6, depth=0.08)])
@@ -160,15 +195,16 @@ def _http_figures(url: str | None, requests: int, connections: int, saturate_s: 
         )
         single_flight = _single_flight(service.url, client, payloads)
         saturation = _saturation(service.url, payloads, ids, connections, saturate_s)
+        open_loop = asyncio.run(_open_loop(service.url, payloads, ids, saturation.detail["plan_rps"] / 2, requests))
     c1 = {"requests": requests, "concurrency": 1, "livez_p50_ms": round(livez, 3)}
     return [
         Figure(
-            "plan_p50_ms",
-            f"/plan with a riskmap_id, {plan_answer['rollouts']} rollouts, simulator states",
-            plan,
-            "ms",
+            "plan_p50_vs_livez",
+            f"/plan p50 over /livez p50, a riskmap_id, {plan_answer['rollouts']} rollouts, simulator states",
+            plan / livez,
+            "ratio",
             3.0,
-            detail=c1,
+            detail={**c1, "plan_p50_ms": round(plan, 3)},
         ),
         single_flight,
         Figure("reason_cache_hit_p50_ms", "/reason cache hit by scene_id", hit_scene, "ms", 3.0, detail=c1),
@@ -181,22 +217,23 @@ def _http_figures(url: str | None, requests: int, connections: int, saturate_s: 
             detail=c1,
         ),
         Figure(
-            "riskmap_p50_ms",
-            "/riskmap, 640x360 simulator frames with depth, embedded defaults, reasoning cached",
-            riskmap,
-            "ms",
+            "riskmap_p50_vs_livez",
+            "/riskmap p50 over /livez p50, 640x360 simulator frames with depth, embedded defaults, reasoning cached",
+            riskmap / livez,
+            "ratio",
             25.0,
-            detail={"requests": fewer, "concurrency": 1},
+            detail={"requests": fewer, "concurrency": 1, "riskmap_p50_ms": round(riskmap, 3), **c1},
         ),
         Figure(
-            "riskmap_synthetic_p50_ms",
-            "/riskmap, the 640x360 synthetic road frame of aras bench http, no depth, reasoning cached",
-            riskmap_synthetic,
-            "ms",
+            "riskmap_synthetic_p50_vs_livez",
+            "/riskmap p50 over /livez p50, the 640x360 synthetic road frame of aras bench http, no depth",
+            riskmap_synthetic / livez,
+            "ratio",
             25.0,
-            detail={"requests": fewer, "concurrency": 1},
+            detail={"requests": fewer, "concurrency": 1, "riskmap_p50_ms": round(riskmap_synthetic, 3), **c1},
         ),
         saturation,
+        *open_loop,
     ]
 
 
@@ -276,6 +313,23 @@ def run_budget(
     load_before = os.getloadavg()
     figures = _http_figures(url, requests, connections, saturate_s)
     figures.append(asyncio.run(_batching(device, rounds)))
+    planner = run_planner_benchmark(device, repeats=10)
+    largest = planner["cases"][len(CASES) - 1]
+    figures.append(
+        Figure(
+            "planner_speedup_vs_reference",
+            f"planner per rollout, {largest['rollouts']} rollouts, against the per-rollout Python reference",
+            float(planner["speedup_vs_reference"]),
+            "x",
+            3000.0,
+            at_least=True,
+            detail={
+                "median_ms": round(largest["median_ms"], 3),
+                "reference_us_per_rollout": round(planner["reference"]["us_per_rollout"], 1),
+                "threads": planner["threads"],
+            },
+        )
+    )
     fusion = fusion_benchmark(device, repeats=50)
     figures.append(
         Figure(
