@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from service.core.camera import NEAR_PLANE_M
 
@@ -154,19 +155,21 @@ class InflatedGrid:
         """One bilinear read per world pose, in its nearest heading bin's layer (headings past the first or last
         bin read the end one); zero off the grid. Any shape; returns the same shape."""
         bins, rows, cols = self.layers.shape
-        layer = (torch.round(yaw / self.bin_width) - self.first_bin).clamp_(0, bins - 1)
         c, s = math.cos(self.heading) / self.resolution, math.sin(self.heading) / self.resolution
         dx, dy = x - self.origin[0], y - self.origin[1]
-        # Off the grid a pose is clamped onto the ring of zeros, and reads zero.
-        u = (dx * c + dy * s).clamp_(0.0, cols - 1.0)
-        v = (dy * c - dx * s).clamp_(0.0, rows - 1.0)
-        u0, v0 = u.floor().clamp_(max=cols - 2), v.floor().clamp_(max=rows - 2)
-        fu, fv = u - u0, v - v0
-        index = ((layer * rows + v0) * cols + u0).long()
-        flat = self.layers.reshape(-1)
-        top = torch.lerp(flat[index], flat[index + 1], fu)
-        bottom = torch.lerp(flat[index + cols], flat[index + cols + 1], fu)
-        return torch.lerp(top, bottom, fv)
+        # Off the grid a pose is clamped onto its layer's ring of zeros, and reads zero; so a read never reaches
+        # into the next layer, and the layers can be one tall image read by one grid_sample.
+        grid = x.new_empty((*x.shape, 2))
+        u, v = grid[..., 0], grid[..., 1]  # written in place: no stacking copy
+        torch.mul(dx, c, out=u).add_(dy, alpha=s).clamp_(0.0, cols - 1.0)
+        torch.mul(dy, c, out=v).sub_(dx, alpha=s).clamp_(0.0, rows - 1.0)
+        layer = torch.round(yaw / self.bin_width).sub_(self.first_bin).clamp_(0, bins - 1)
+        v.add_(layer, alpha=rows)
+        u.mul_(2.0 / (cols - 1)).sub_(1.0)
+        v.mul_(2.0 / (bins * rows - 1)).sub_(1.0)
+        tall = self.layers.view(1, 1, bins * rows, cols)
+        read = F.grid_sample(tall, grid.view(1, 1, -1, 2), mode="bilinear", padding_mode="zeros", align_corners=True)
+        return read.view(x.shape)
 
 
 def heading_bins(yaw: torch.Tensor, bin_width: float = DEFAULT_HEADING_BIN_RAD) -> tuple[int, int, float]:
