@@ -164,6 +164,7 @@ async def _open_loop(url: str, payloads: Payloads, ids: list[str], rate_rps: flo
         "open_loop_p50_ms": report["p50_ms"],
         "open_loop_p99_ms": report["p99_ms"],
         "concurrency_1_p50_ms": round(c1, 3),
+        "send_lag_p99_ms": report["send_lag_p99_ms"],  # how late the client itself sent: its own share
         "errors_by_class": report["errors_by_class"],
     }
     what = "/plan open loop at half the saturated /plan rate, {} over the concurrency-1 p50 (same client)"
