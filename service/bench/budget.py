@@ -20,7 +20,7 @@ import statistics
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import httpx
@@ -78,6 +78,10 @@ class Figure:
 
 def _post(client: httpx.Client, request: LoadRequest) -> httpx.Response:
     return client.request(request.method, request.path, files=request.files, data=request.data, json=request.json)
+
+
+def _without_trajectory(request: LoadRequest) -> LoadRequest:
+    return replace(request, json={**(request.json or {}), "trajectory": False})
 
 
 def _rotating(build: Callable[[int], LoadRequest], client: httpx.Client) -> Callable[[], httpx.Response]:
@@ -186,6 +190,9 @@ def _http_figures(url: str | None, requests: int, connections: int, saturate_s: 
         plan_answer = _post(client, payloads.plan(0, ids[0])).json()
         livez = median_ms(lambda: client.get("/livez"), requests)
         plan = median_ms(_rotating(lambda i: payloads.plan(i, ids[i % len(ids)]), client), requests)
+        bare = median_ms(
+            _rotating(lambda i: _without_trajectory(payloads.plan(i, ids[i % len(ids)])), client), requests
+        )
         hit_scene = median_ms(_rotating(lambda i: payloads.reason(i, "budget-hit"), client), requests)
         hit_hash = median_ms(_rotating(lambda i: payloads.reason(0, None), client), requests)
         fewer = max(10, requests // 5)
@@ -205,7 +212,7 @@ def _http_figures(url: str | None, requests: int, connections: int, saturate_s: 
             plan / livez,
             "ratio",
             3.0,
-            detail={**c1, "plan_p50_ms": round(plan, 3)},
+            detail={**c1, "plan_p50_ms": round(plan, 3), "plan_p50_ms_trajectory_false": round(bare, 3)},
         ),
         single_flight,
         Figure("reason_cache_hit_p50_ms", "/reason cache hit by scene_id", hit_scene, "ms", 3.0, detail=c1),
