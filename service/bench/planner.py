@@ -1,8 +1,9 @@
 """``aras bench planner``: the vectorized planner against a per-rollout Python loop of the same cost.
 
-Every case runs on one 640×360 risk map fused from 8 hazards, 30 steps: the planner reads the footprint-inflated
-ground grid once a waypoint (``ground_grid``; its build is in every plan's time), and beside it the same planner
-sampling every body point in the image (``exact_footprint``, as the reference loop does). Medians over repeated
+Every case runs on one 640×360 risk map fused from 8 hazards, 30 steps: the planner as the service runs it
+(``footprint="auto"``), and beside it the same planner always reading the footprint-inflated ground grid once a
+waypoint (``grid``; its build is in every plan's time) and always sampling every body point in the image
+(``exact``, as the reference loop does). Medians over repeated
 runs in one process; on CUDA every run is synchronized.
 """
 
@@ -87,7 +88,8 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     extrinsics = extrinsics_from_mount(CameraMount(), 0.0, 0.0, 0.0)
     state = BikeState(x=0.0, y=0.0, yaw=0.0, v=10.0, steer=0.0)
     planner = Planner(device=torch_device)
-    exact = Planner(device=torch_device, exact_footprint=True)  # every body point sampled: the footprint before
+    gridded = Planner(device=torch_device, footprint="grid")  # one read a waypoint, whatever the case's size
+    exact = Planner(device=torch_device, footprint="exact")  # every body point sampled: the footprint before
 
     def request(grid: tuple[int, int]) -> PlanRequest:
         config = PlannerConfig(accel_samples=grid[0], steer_rate_samples=grid[1])
@@ -98,6 +100,7 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     for grid in grids:
         plan_request = request(grid)
         median = _median_ms(lambda plan_request=plan_request: planner.plan(plan_request), repeats, synchronize)
+        grid_ms = _median_ms(lambda plan_request=plan_request: gridded.plan(plan_request), repeats, synchronize)
         exact_ms = _median_ms(lambda plan_request=plan_request: exact.plan(plan_request), repeats, synchronize)
         rollouts = plan_request.config.rollouts
         steps = plan_request.config.steps
@@ -107,6 +110,7 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
                 "steps": steps,
                 "median_ms": median,
                 "us_per_rollout": median * 1e3 / rollouts,
+                "grid_median_ms": grid_ms,
                 "exact_footprint_median_ms": exact_ms,
                 "speedup_vs_exact_footprint": exact_ms / median,
             }

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -19,7 +20,8 @@ from service.core.camera import Extrinsics, Intrinsics
 from service.core.critics import DEFAULT_CRITICS, Critic, RolloutBatch, Score
 from service.core.dynamics import BikeParams, Rollouts, simulate
 from service.core.errors import InputError, require_finite, require_finite_fields
-from service.core.ground_grid import GroundGrid, heading_bins
+from service.core.ground_grid import DEFAULT_RESOLUTION_M, GroundGrid, heading_bins
+from service.core.ground_grid import Footprint as GridFootprint
 from service.core.risk_sampling import (
     MARGIN_WEIGHTS,
     BodyPoint,
@@ -75,6 +77,15 @@ CPU_CHUNK = 4
 """On a CPU a batch is planned a few requests at a time: one request's rollout tensors (441 × 30 floats) stay in
 the core's cache, 32 requests' do not, and the batched call was slower per plan than one at a time."""
 MAX_CHUNK = 1_000_000
+
+FootprintMode = Literal["auto", "grid", "exact"]
+"""``exact`` samples the image at every body point of every waypoint (the reference the tests hold the grid to);
+``grid`` reads the footprint-inflated ground grid once a waypoint (``ground_grid``); ``auto`` takes whichever
+costs less for the plan's rollouts: the grid's build pays for itself past about 2,000 rollouts, not at 441."""
+GRID_CELL_COST = 0.35
+"""What inflating one grid cell for one heading bin costs, in exact body-point samples: measured here (one
+thread), a 441-rollout plan at 10 m/s samples 132 k body points in about 3 ms, and building and reading its grid,
+92 k cells × 7 bins, takes about 8 ms."""
 
 MAX_STEPS = 200
 MAX_SAMPLES = 3_000_000
@@ -233,16 +244,17 @@ class Planner:
         device: torch.device | str = "cpu",
         critics: Sequence[Critic] = DEFAULT_CRITICS,
         chunk: int | None = None,
-        exact_footprint: bool = False,
+        footprint: FootprintMode = "auto",
     ) -> None:
         """``chunk``: most requests planned in one vectorized call (default: ``CPU_CHUNK`` on a CPU, all of them
-        on a GPU). ``exact_footprint``: sample the image at every body point of every waypoint (the reference the
-        tests hold the ground grid to) instead of one read a waypoint in the footprint-inflated ground grid."""
+        on a GPU). ``footprint``: how the risk under the body is read (``FootprintMode``)."""
         self.bike = bike
         self.device = torch.device(device)
         self.critics = tuple(critics)
         self.chunk = chunk or (CPU_CHUNK if self.device.type == "cpu" else MAX_CHUNK)
-        self.exact_footprint = exact_footprint
+        if footprint not in get_args(FootprintMode):
+            raise InputError("footprint", f"must be one of {get_args(FootprintMode)}, got {footprint!r}")
+        self.footprint = footprint
 
     def plan(self, request: PlanRequest) -> PlanResult:
         return self.plan_batch([request])[0]
@@ -354,7 +366,8 @@ class Planner:
         dtype, device = torch.float32, self.device
         waypoint_risk = None
         if requests[0].risk_map is not None:
-            waypoint_risk = (self._exact_risk if self.exact_footprint else self._grid_risk)(requests, rollouts)
+            grid = self._grid_pays(requests[0].config, rollouts)
+            waypoint_risk = (self._grid_risk if grid else self._exact_risk)(requests, rollouts)
         most = max((len(r.obstacles) for r in requests), default=0)
         obstacles = torch.zeros((len(requests), most, 3), dtype=dtype, device=device)
         obstacle_valid = torch.zeros((len(requests), most), dtype=torch.bool, device=device)
@@ -400,24 +413,36 @@ class Planner:
         body = planned_body_points(self.bike, requests[0].config)
         return sample_body_risk(maps.unsqueeze(1), homography, rollouts.x, rollouts.y, rollouts.yaw, body)
 
+    def _grid_pays(self, config: PlannerConfig, rollouts: Rollouts) -> bool:
+        """Whether the ground grid is cheaper than sampling every body point, for ``footprint="auto"``: its
+        build grows with cells × heading bins, the sampling with waypoints × body points (the first request's
+        rollouts stand for the batch's)."""
+        if self.footprint != "auto":
+            return self.footprint == "grid"
+        x, y, margin = rollouts.x[0], rollouts.y[0], 2 * self._grid_margin(config)
+        cells = (float(x.max() - x.min()) + margin) * (float(y.max() - y.min()) + margin) / DEFAULT_RESOLUTION_M**2
+        _, bins, _ = heading_bins(rollouts.yaw[0])
+        return x.numel() * config.body_samples > GRID_CELL_COST * cells * bins
+
+    def _footprint(self, config: PlannerConfig) -> GridFootprint:
+        return body_footprint(self.bike.length, self.bike.rear_overhang, self.bike.width, config.margin_m)
+
+    def _grid_margin(self, config: PlannerConfig) -> float:
+        """How far past the waypoints the grid reaches: as far as the footprint and its margin do, and more."""
+        footprint = self._footprint(config)
+        widest = footprint.half_width + max((reach for reach, _ in footprint.bands), default=0.0)
+        return max(footprint.front, footprint.rear) + widest + 0.5
+
     def _grid_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
         """One read a waypoint: each map warped onto the ground where its rollouts go, inflated by the body."""
-        footprint = body_footprint(
-            self.bike.length, self.bike.rear_overhang, self.bike.width, requests[0].config.margin_m
-        )
-        # The grid reaches past the waypoints as far as the footprint (and its margin) does, and a little more.
-        reach = (
-            max(footprint.front, footprint.rear)
-            + footprint.half_width
-            + max((r for r, _ in footprint.bands), default=0.0)
-        )
+        footprint, margin = self._footprint(requests[0].config), self._grid_margin(requests[0].config)
         risks = []
         for b, request in enumerate(requests):
             x, y, yaw = rollouts.x[b], rollouts.y[b], rollouts.yaw[b]
             risk_map = request.risk_map
             cost = risk_map.detach().cpu().numpy() if isinstance(risk_map, torch.Tensor) else np.asarray(risk_map)
             K, T_cw = request.intrinsics.matrix(), np.asarray(request.extrinsics.matrix)
-            grid = GroundGrid.covering(cost, K, T_cw, x, y, request.state.yaw, reach + 0.5)
+            grid = GroundGrid.covering(cost, K, T_cw, x, y, request.state.yaw, margin)
             inflated = grid.inflated(footprint, *heading_bins(yaw)).to(self.device)
             risks.append(inflated.sample(x, y, yaw))
         return torch.stack(risks)

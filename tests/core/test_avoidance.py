@@ -65,7 +65,7 @@ def test_swerve_rollouts_start_avoiding_a_far_pothole_with_a_real_steering_rate(
     # Held for the whole horizon (the paper's DWA), the smallest steering rate already "clears" a pothole
     # 18 m ahead, so the planner steers by one grid step at most and puts the swerve off.
     # (With the exact body points: the ground grid's footprint is continuous and a little wider, so it steers more.)
-    assert abs(_plan_around(18.0, Planner(exact_footprint=True), steer_pulse_s=0.0, margin_m=0.0)) <= step * 1.01
+    assert abs(_plan_around(18.0, Planner(footprint="exact"), steer_pulse_s=0.0, margin_m=0.0)) <= step * 1.01
     assert abs(_plan_around(18.0)) >= 2 * step * 0.99
 
 
@@ -73,10 +73,15 @@ def test_the_body_length_catches_a_pothole_that_falls_between_waypoints():
     small = Pothole(x=9.0, y=0.0, semi_x=0.25, semi_y=0.25, depth=0.06)
     straight = dict(accel_samples=1, steer_rate_samples=1, margin_m=0.0)
     # Waypoints every 0.8 m: at 8 m/s from x = 0 they land at 0.8 k; 9.0 is 0.2 m from 8.8 and 9.6 is past it.
-    exact = Planner(exact_footprint=True)  # the body points' sampler; the ground grid's footprint is continuous
+    exact = Planner(footprint="exact")  # the body points' sampler; the ground grid's footprint is continuous
     point = exact.plan(_request(small, longitudinal_samples=1, **straight))
     body = exact.plan(_request(small, longitudinal_samples=2, **straight))
-    assert point.terms["risk"] == 0.0 < body.terms["risk"] <= Planner().plan(_request(small, **straight)).terms["risk"]
+    assert (
+        point.terms["risk"]
+        == 0.0
+        < body.terms["risk"]
+        <= Planner(footprint="grid").plan(_request(small, **straight)).terms["risk"]
+    )
 
 
 def test_a_swerve_once_begun_is_kept_when_both_ways_round_cost_the_same():

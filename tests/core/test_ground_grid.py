@@ -11,6 +11,7 @@ import torch
 from service.bench.planner import HEIGHT, WIDTH, benchmark_hazards
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.core.dynamics import BikeParams, simulate
+from service.core.errors import InputError
 from service.core.fusion import fuse_risk_map
 from service.core.ground_grid import Footprint, GroundGrid, heading_bins
 from service.core.planner import BikeState, Planner, PlannerConfig, PlanRequest
@@ -106,3 +107,17 @@ def test_cells_behind_the_camera_hold_nothing():
     assert centres[0].tolist() == pytest.approx([-20.0, 30.0])
     behind, ahead = grid.cost[grid.cost.shape[0] // 2, [0, -1]]
     assert behind == 0.0 and ahead == 1.0
+
+
+def test_auto_reads_the_grid_only_where_its_build_pays():
+    """441 rollouts sample their body points (cheaper than building the grid); 10,000 read the grid."""
+    extrinsics = _camera(0.0, 0.0, 0.0)
+    for grid, expected in (((21, 21), "exact"), ((100, 100), "grid")):
+        config = PlannerConfig(accel_samples=grid[0], steer_rate_samples=grid[1])
+        request = PlanRequest(
+            BikeState(0.0, 0.0, 0.0, 10.0, 0.0), 60.0, 0.0, INTRINSICS, extrinsics, RISK, config=config
+        )
+        auto = Planner().plan(request)
+        assert auto.terms == Planner(footprint=expected).plan(request).terms
+    with pytest.raises(InputError):
+        Planner(footprint="points")
