@@ -4,8 +4,9 @@ Over HTTP (``aras serve`` in its own process unless ``--url``): /plan and /reaso
 simulator frame and on the synthetic one, 64 concurrent identical /reason misses against the reasoner's call
 count, /plan's saturated throughput against /livez's through a bare keep-alive client, and /plan in an open loop
 at half that rate against its concurrency-1 p50. In this process, after the server is gone so they do not compete
-for the CPU: the planner against its per-rollout reference, risk fusion alone, and 32 plans through a WorkerPool
-batched against one at a time. Targets are ratios where absolute times vary between days on a shared machine.
+for the CPU: the planner against its per-rollout reference, risk fusion alone, 32 plans through a WorkerPool
+batched against one at a time, and where a /plan's time goes stage by stage (``plan_path``). Targets are
+ratios where absolute times vary between days on a shared machine.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from clients.loadtest.rawhttp import saturate, serialize
 from clients.loadtest.report import summarize
 from clients.loadtest.runner import client_for, run_open_loop, send
 from service.bench.http import median_ms
+from service.bench.plan_path import plan_path_stages
 from service.bench.planner import CASES, HEIGHT, WIDTH, benchmark_hazards, fusion_benchmark, run_planner_benchmark
 from service.bench.served import metric_value
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
@@ -352,6 +354,7 @@ def run_budget(
     return {
         "figures": [figure.entry() for figure in figures],
         "all_hold": all(figure.holds for figure in figures),
+        "plan_path_us": {name: round(value, 1) for name, value in plan_path_stages().items()},
         "machine": {
             "cpus": os.cpu_count(),
             "processor": platform.processor() or platform.machine(),

@@ -11,7 +11,7 @@ from service.api.deps import DeadlineDep, ServicesDep, require_content_type
 from service.api.errors import COMMON_ERRORS, ApiError, error_responses
 from service.api.schemas import PlanBody, PlanCost, PlanResponse, TrajectoryPoint, json_response
 from service.core.camera import Extrinsics, Intrinsics
-from service.core.planner import BikeState, Obstacle
+from service.core.planner import BikeState, Obstacle, PlanResult
 from service.serving.plan import RiskMapNotFoundError, plan, planner_config
 
 router = APIRouter(tags=["plan"])
@@ -49,22 +49,21 @@ async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep
             f"{services.settings.riskmap_ttl_s:g} s); post the frame to /riskmap again",
             "riskmap_id",
         ) from None
-    return json_response(
-        PlanResponse(
-            a=result.accel,
-            delta_dot=result.steer_rate,
-            cost=PlanCost(**result.cost),
-            terms=PlanCost(total=result.cost["total"], **result.terms),
-            trajectory=[
-                TrajectoryPoint(x=p.x, y=p.y, yaw=p.yaw, v=p.v, steer=p.steer, lean=p.lean) for p in result.trajectory
-            ]
-            if body.trajectory
-            else [],
-            feasible=result.feasible,
-            feasible_rollouts=result.feasible_rollouts,
-            rollouts=result.rollouts,
-            message=result.message,
-            riskmap_id=body.riskmap_id,
-            latency_ms=(time.perf_counter() - started) * 1e3,
-        )
+    return json_response(plan_response(result, body.riskmap_id, body.trajectory, (time.perf_counter() - started) * 1e3))
+
+
+def plan_response(result: PlanResult, riskmap_id: str | None, trajectory: bool, latency_ms: float) -> PlanResponse:
+    points = [TrajectoryPoint(x=p.x, y=p.y, yaw=p.yaw, v=p.v, steer=p.steer, lean=p.lean) for p in result.trajectory]
+    return PlanResponse(
+        a=result.accel,
+        delta_dot=result.steer_rate,
+        cost=PlanCost(**result.cost),
+        terms=PlanCost(total=result.cost["total"], **result.terms),
+        trajectory=points if trajectory else [],  # false: nothing to encode
+        feasible=result.feasible,
+        feasible_rollouts=result.feasible_rollouts,
+        rollouts=result.rollouts,
+        message=result.message,
+        riskmap_id=riskmap_id,
+        latency_ms=latency_ms,
     )
