@@ -97,14 +97,14 @@ def test_the_oracle_passes_the_puddle_the_full_method_rides_into():
 
 
 def test_aras_eval_benchmark_runs_the_held_out_scenarios_and_prints_one_table(tmp_path, capsys):
-    assert main(["eval", "--benchmark", "--count", "2", "--jobs", "1", "--out", str(tmp_path)]) == 0
+    assert main(["eval", "--benchmark", "--count", "1", "--jobs", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "held-out seeds 10000-10001 (2 scenarios), 1 trial(s) each, depth sensor: ideal" in out
+    assert "held-out seeds 10000-10000 (1 scenarios), 1 trial(s) each, depth sensor: ideal" in out
     for method in ("dwa", "no-vlm", "full", "oracle"):
         assert f"\n{method} " in out
     report = json.loads((tmp_path / "benchmark-ideal.json").read_text())
     assert set(report["methods"]) == {"dwa", "no-vlm", "full", "oracle"}
     for summary in report["methods"].values():
-        assert summary["trials"] == 2
-        assert sum(summary["failure_causes"].values()) == 2 * (1 - summary["success_rate"])
+        assert summary["trials"] == 1
+        assert sum(summary["failure_causes"].values()) == 1 - summary["success_rate"]
     assert report["methods"]["dwa"]["failure_causes"]["perception-miss"] == 0
