@@ -14,10 +14,9 @@ import numpy as np
 from clients.credentials import Credentials
 from clients.sim.loop import METHODS, LoopSettings, Method
 from clients.sim.run import drive_cells, service_url, service_urls, sim_report
-from clients.sim.scenario import Scenario, load_scenario
+from clients.sim.scenario import SCENARIO_DIR, Scenario, load_scenario
 from clients.sim.triptych import write_triptychs
 
-SCENARIO_DIR = Path(__file__).parent / "scenarios"
 PAPER_SCENARIOS = (
     SCENARIO_DIR / "paper-1-small-pothole-in-lane.json",
     SCENARIO_DIR / "paper-2-large-pothole-road-centre.json",

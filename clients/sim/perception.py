@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.sim.render import Frame, Renderer
-from clients.sim.scenario import Scenario, ScenarioError, load_scenario
+from clients.sim.scenario import SCENARIO_DIR, Scenario, ScenarioError, load_scenario
 from clients.sim.sensors import DepthModel, sensed_depth
 from clients.sim.world import Distractor, Hazard, truth_label
 from service.backends.base import MetricDepth, Reasoning, Segment, Segmenter
@@ -477,8 +477,6 @@ def perception_table(report: dict[str, object]) -> str:
 
 def perception_command(args: argparse.Namespace) -> int:
     """``aras perception``: every scenario (or those given), a table or one JSON object, and ``--out`` JSON."""
-    from clients.sim.evaluate import SCENARIO_DIR  # evaluate imports this module (through its triptychs)
-
     paths = args.scenarios or sorted(SCENARIO_DIR.glob("*.json"))
     try:
         scenarios = [load_scenario(path) for path in paths]

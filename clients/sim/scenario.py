@@ -41,6 +41,9 @@ from clients.sim.render import Appearance
 from clients.sim.world import VERTICAL_KINDS, Distractor, DistractorKind, Hazard, HazardKind, Road, World
 from service.core.camera import CameraMount, Intrinsics
 
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+"""The scenario files shipped with the package: the paper's three and our own."""
+
 
 class ScenarioError(ValueError):
     """A scenario file that cannot be used; the message names the file and the field."""

@@ -11,7 +11,7 @@ from fastapi import APIRouter, FastAPI, Query, Request
 from fastapi.responses import RedirectResponse, Response
 from pydantic import FiniteFloat
 
-from service.api.dashboard_schemas import DefaultCamera, FeedAck, FeedLatest, FeedPost, MountOut
+from service.api.dashboard_schemas import DefaultCamera, FeedAck, FeedEntry, FeedLatest, FeedPost, MountOut
 from service.api.deps import require_content_type
 from service.api.errors import error_responses
 from service.api.schemas import Intrinsics, json_response
@@ -37,11 +37,11 @@ Side = Annotated[int, Query(ge=1, le=16384, description="Pixels.")]
 
 def install(app: FastAPI) -> None:
     """Serve the dashboard from ``app``, with a feed of its own."""
-    app.state.dashboard_feed = DashboardFeed()
+    app.state.dashboard_feed = DashboardFeed[FeedPost]()
     app.include_router(router)
 
 
-def _feed(request: Request) -> DashboardFeed:
+def _feed(request: Request) -> DashboardFeed[FeedPost]:
     return request.app.state.dashboard_feed
 
 
@@ -116,4 +116,6 @@ async def publish(post: FeedPost, request: Request) -> Response:
     response_model=FeedLatest,
 )
 async def latest(request: Request) -> Response:
-    return json_response(_feed(request).latest())
+    feed = _feed(request)
+    entry = None if feed.latest is None else FeedEntry(**dict(feed.latest.post), seq=feed.latest.seq)
+    return json_response(FeedLatest(published=feed.published, entry=entry))
