@@ -7,9 +7,10 @@ from collections.abc import Sequence
 from typing import Annotated, Literal
 
 from fastapi.responses import Response
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, create_model
 
 from service.backends.base import ReasonedHazard
+from service.core.critics import DEFAULT_CRITICS
 from service.core.planner import PLANNER_BOUNDS
 
 MAX_OBSTACLES = 64
@@ -184,13 +185,18 @@ def _within(name: str):
     return Field(None, ge=bound.low, le=bound.high)
 
 
-class Weights(StrictModel):
-    goal: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
-    speed: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
-    risk: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
-    lean: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
-    obstacle: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
-    continuity: FiniteFloat | None = Field(None, ge=0.0, le=1e4)
+# One field per registered critic (service/core/critics.py), named and defaulted there.
+Weights = create_model(
+    "Weights",
+    __base__=StrictModel,
+    **{
+        critic.name: (
+            FiniteFloat | None,
+            Field(None, ge=0.0, le=1e4, description=f"β_{critic.name}; default {critic.default_weight:g}"),
+        )
+        for critic in DEFAULT_CRITICS
+    },
+)
 
 
 class PlannerOverrides(StrictModel):
@@ -239,14 +245,10 @@ class TrajectoryPoint(ResponseModel):
     lean: float
 
 
-class PlanCost(ResponseModel):
-    total: float
-    goal: float
-    speed: float
-    risk: float
-    lean: float
-    obstacle: float
-    continuity: float
+PlanCost = create_model(
+    "PlanCost", __base__=ResponseModel, total=(float, ...), **{critic.name: (float, ...) for critic in DEFAULT_CRITICS}
+)
+"""``total`` and one field per registered critic."""
 
 
 class PlanResponse(ResponseModel):

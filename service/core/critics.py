@@ -2,16 +2,21 @@
 
 Every critic scores all rollouts at once and returns ``ψ (B, R)``; some also rule rollouts infeasible.
 The paper's three are goal, speed and risk; lean and obstacles are ours (the plain DWA baseline uses obstacles).
+
+A critic carries its name and its default weight β, and ``DEFAULT_CRITICS`` is the one registry: the planner's
+``CostWeights``, the request's ``planner.weights`` and the answer's ``cost`` and ``terms`` are all derived from it.
+Adding a critic is a class here and its entry in ``DEFAULT_CRITICS`` (then regenerate the OpenAPI document).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields, make_dataclass
 from typing import Protocol
 
 import torch
 
 from service.core.dynamics import BikeParams, Rollouts
+from service.core.errors import InputError, require_finite_fields
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,9 @@ class Score:
 
 class Critic(Protocol):
     name: str
+    """Its key in ``planner.weights``, ``cost`` and ``terms``."""
+    default_weight: float
+    """β when the request does not set it."""
 
     def evaluate(self, batch: RolloutBatch) -> Score: ...
 
@@ -58,6 +66,7 @@ class GoalCritic:
     """ψ_goal: Euclidean distance from the rollout's final position to the goal (m)."""
 
     name = "goal"
+    default_weight = 1.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         dx = batch.rollouts.x[:, -1] - batch.goal[:, 0:1]
@@ -69,6 +78,7 @@ class SpeedCritic:
     """ψ_speed: ``v_max − v_T``, the shortfall of the final speed (m/s)."""
 
     name = "speed"
+    default_weight = 0.5
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         return Score(batch.desired_speed - batch.rollouts.speed[:, -1])
@@ -78,6 +88,9 @@ class RiskCritic:
     """ψ_risk: mean risk under the body along the rollout, in [0, C_max]; zero with no risk map."""
 
     name = "risk"
+    # Goal distance is in metres and risk in cost units, so risk weighs more: a hazard crossed by a few
+    # of 30 waypoints must outweigh the few centimetres of goal distance a swerve costs.
+    default_weight = 20.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         if batch.waypoint_risk is None:
@@ -92,6 +105,7 @@ class LeanCritic:
     """
 
     name = "lean"
+    default_weight = 0.5
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         return Score(batch.rollouts.max_abs_lean / batch.bike.max_lean, batch.rollouts.feasible)
@@ -104,6 +118,7 @@ class ObstacleCritic:
     """
 
     name = "obstacle"
+    default_weight = 10.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         rollouts = batch.rollouts
@@ -131,6 +146,7 @@ class ContinuityCritic:
     becomes clearly better."""
 
     name = "continuity"
+    default_weight = 1.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         change = (batch.steer_rate - batch.current_steer_rate).abs() / batch.steer_rate_limit.clamp_min(1e-6)
@@ -145,3 +161,19 @@ DEFAULT_CRITICS: tuple[Critic, ...] = (
     ObstacleCritic(),
     ContinuityCritic(),
 )
+
+
+def _check_weights(weights: object) -> None:
+    require_finite_fields(weights, "planner.weights")
+    for item in fields(weights):  # type: ignore[arg-type]
+        if getattr(weights, item.name) < 0:
+            raise InputError(f"planner.weights.{item.name}", "must be >= 0")
+
+
+CostWeights = make_dataclass(
+    "CostWeights",
+    [(critic.name, float, field(default=critic.default_weight)) for critic in DEFAULT_CRITICS],
+    frozen=True,
+    namespace={"__post_init__": _check_weights, "__module__": __name__, "__doc__": "β of each registered critic."},
+)
+"""A frozen dataclass with one float field per critic of ``DEFAULT_CRITICS``, defaulting to its weight."""

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 import numpy as np
 import torch
 
 from service.core.camera import Extrinsics, Intrinsics
-from service.core.critics import DEFAULT_CRITICS, Critic, RolloutBatch, Score
+from service.core.critics import DEFAULT_CRITICS, CostWeights, Critic, RolloutBatch, Score
 from service.core.dynamics import BikeParams, Rollouts, simulate
 from service.core.errors import InputError, require_finite, require_finite_fields
 from service.core.ground_grid import DEFAULT_RESOLUTION_M, GroundGrid, heading_bins
@@ -30,25 +30,6 @@ from service.core.risk_sampling import (
     grid_homography,
     sample_body_risk,
 )
-
-
-@dataclass(frozen=True)
-class CostWeights:
-    """β of each critic. Goal distance is in metres and risk in cost units, so risk weighs more: a hazard
-    crossed by a few of 30 waypoints must outweigh the few centimetres of goal distance a swerve costs."""
-
-    goal: float = 1.0
-    speed: float = 0.5
-    risk: float = 20.0
-    lean: float = 0.5
-    obstacle: float = 10.0
-    continuity: float = 1.0
-
-    def __post_init__(self) -> None:
-        require_finite_fields(self, "planner.weights")
-        for item in fields(self):
-            if getattr(self, item.name) < 0:
-                raise InputError(f"planner.weights.{item.name}", "must be >= 0")
 
 
 @dataclass(frozen=True)
