@@ -8,8 +8,11 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
+
+import httpx
 
 from clients import credentials
 from clients.loadtest import ENDPOINTS
@@ -19,6 +22,18 @@ from service.runtime import tune_allocator
 if TYPE_CHECKING:
     from clients.credentials import Credentials
     from clients.sim.loop import LoopSettings
+
+URL_CHECK_TIMEOUT_S = 5.0
+
+
+class CommandError(Exception):
+    """A mistake in the command's arguments: ``aras`` prints it as one line and exits with status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        # argparse prints its usage block first, a dozen lines for some commands; `--help` shows it on request.
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 _DEPTH_MODELS = ("ideal", "stereo", "stereo-automotive", "none")
@@ -38,7 +53,10 @@ def _depth_argument(parser: argparse.ArgumentParser) -> None:
 def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> None:
     _depth_argument(parser)
     parser.add_argument(
-        "--riskmap-every", type=int, default=1, help="a new risk map every K control steps (default: 1, every step)"
+        "--riskmap-every",
+        type=_positive_int,
+        default=1,
+        help="a new risk map every K control steps (default: 1, every step)",
     )
     parser.add_argument(
         "--sequential",
@@ -70,8 +88,6 @@ replica, at most four (every replica loads the configured models)."""
 
 
 def _replicas(args: argparse.Namespace) -> int:
-    if args.replicas is not None and getattr(args, "url", None):
-        raise SystemExit("aras: --replicas starts services for the run; it cannot be given with --url")
     return args.replicas or min(args.jobs, os.cpu_count() or 1)
 
 
@@ -85,8 +101,6 @@ def _positive_int(text: str) -> int:
 def _loop_settings(args: argparse.Namespace, keys: Credentials | None = None) -> LoopSettings:
     from clients.sim.loop import LoopSettings
 
-    if args.riskmap_every < 1:
-        raise SystemExit("aras: --riskmap-every must be >= 1")
     settings = LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential, depth=args.depth)
     return settings if keys is None else dataclasses.replace(settings, credentials=keys)
 
@@ -96,8 +110,48 @@ def _keys(args: argparse.Namespace) -> Credentials:
     return credentials.from_args(args, starts_service=not args.url)
 
 
+def _require_service(url: str) -> None:
+    """A given ``--url`` answers ``/livez`` as an ARAS service does, or the command stops before it starts."""
+    try:
+        status = httpx.get(f"{url.rstrip('/')}/livez", timeout=URL_CHECK_TIMEOUT_S).status_code
+    except (httpx.HTTPError, httpx.InvalidURL) as error:
+        raise CommandError(f"--url {url}: no service answers there ({error or type(error).__name__})") from None
+    if status != 200:
+        raise CommandError(f"--url {url}: GET /livez answered {status}, not an ARAS service")
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    """What can be checked before anything starts: scenario files, and the services named by ``--url``."""
+    urls = getattr(args, "url", None) or []
+    urls = [urls] if isinstance(urls, str) else urls
+    if getattr(args, "replicas", None) is not None and urls:
+        raise CommandError("--replicas starts services for the run; it cannot be given with --url")
+    paths = [getattr(args, "scenario", None), *(getattr(args, "scenarios", None) or [])]
+    if any(path is not None for path in paths):
+        from clients.sim.scenario import ScenarioError, load_scenario  # deferred: it loads the renderer and torch
+
+        try:
+            for path in filter(None, paths):
+                load_scenario(path)
+        except ScenarioError as error:  # it names the file and the field
+            raise CommandError(str(error)) from None
+    for url in urls:
+        _require_service(url)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    tune_allocator()
+    try:
+        _check_arguments(args)
+        return _run(args)
+    except CommandError as error:
+        print(f"aras {args.command}: {error}", file=sys.stderr)
+        return 2
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="aras", description="ARAS: rider assistance from a front camera.")
+    parser = _Parser(prog="aras", description="ARAS: rider assistance from a front camera.")
     commands = parser.add_subparsers(dest="command", required=True)
     demo = commands.add_parser("demo", help="the closed loop on paper scenario 1, three methods: rows and figures")
     demo.add_argument("--trials", type=int, default=2, help="per method (default: 2)")
@@ -209,9 +263,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    tune_allocator()
+def _run(args: argparse.Namespace) -> int:
     if args.command == "demo":
         from pathlib import Path
 

@@ -1,9 +1,12 @@
 import json
 import os
+import socket
 
 import pytest
+from fastapi import FastAPI
 
 from service.cli import main
+from service.server import serving_in_thread
 
 
 def test_bench_planner_prints_the_documented_json(capsys):
@@ -52,12 +55,95 @@ def test_bench_loop_prints_the_cpu_of_each_side_per_step(capsys):
     assert 0 < report["cores_busy"] <= (os.cpu_count() or 1)
 
 
-def test_replicas_are_refused_beside_a_given_service():
-    scenario = "clients/sim/scenarios/paper-1-small-pothole-in-lane.json"
+SCENARIO = "clients/sim/scenarios/paper-1-small-pothole-in-lane.json"
+
+
+def _closed_port() -> int:
+    """A loopback port nothing listens on (bound, then released)."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def bad_scenario(tmp_path_factory: pytest.TempPathFactory) -> str:
+    path = tmp_path_factory.mktemp("scenarios") / "bad.json"
+    path.write_text(json.dumps({"name": "bad", "road": {"kind": "straight"}}))
+    return str(path)
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    """``aras argv`` exits with status 2 and one line on stderr (no traceback, no usage block); that line."""
+    try:
+        status = main(argv)
+    except SystemExit as exit_:  # argparse's own errors
+        status = exit_.code
+    captured = capsys.readouterr()
+    assert status == 2, captured.err
+    assert captured.out == ""
+    lines = captured.err.splitlines()
+    assert len(lines) == 1, captured.err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sim", "--scenario", "missing.json"],
+        ["eval", "--scenarios", SCENARIO, "missing.json"],
+        ["perception", "--scenarios", "missing.json"],
+        ["carla", "--scenario", "missing.json"],
+        ["bench", "loop", "--scenario", "missing.json"],
+    ],
+)
+def test_a_missing_scenario_file_is_one_line_naming_it(capsys, argv):
+    assert _one_line_error(capsys, argv).endswith("missing.json: cannot read: No such file or directory")
+
+
+@pytest.mark.parametrize("command", [["sim", "--scenario"], ["eval", "--scenarios"], ["carla", "--scenario"]])
+def test_a_bad_scenario_file_is_one_line_naming_its_fields(capsys, bad_scenario, command):
+    line = _one_line_error(capsys, [*command, bad_scenario])
+    assert line.startswith(f"aras {command[0]}: {bad_scenario}: ") and "road.length_m: Field required" in line
+
+
+@pytest.mark.parametrize("option", ["--jobs", "--riskmap-every"])
+@pytest.mark.parametrize(
+    ("prog", "command"),
+    [("aras sim", ["sim", "--scenario", SCENARIO]), ("aras eval", ["eval"]), ("aras bench loop", ["bench", "loop"])],
+)
+def test_a_count_below_one_is_one_line(capsys, prog, command, option):
+    line = _one_line_error(capsys, [*command, option, "0"])
+    assert line == f"{prog}: error: argument {option}: must be >= 1, got 0 (see {prog} --help)"
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["sim", "--scenario", SCENARIO],
+        ["eval"],
+        ["carla", "--scenario", SCENARIO],
+        ["bench", "http"],
+        ["bench", "budget"],
+        ["loadtest"],
+    ],
+)
+def test_an_unreachable_url_is_one_line_before_anything_starts(capsys, command):
+    url = f"http://127.0.0.1:{_closed_port()}"
+    line = _one_line_error(capsys, [*command, "--url", url])
+    assert line.startswith(f"aras {command[0]}: --url {url}: no service answers there")
+
+
+def test_a_url_that_is_no_aras_service_is_one_line(capsys):
+    with serving_in_thread(FastAPI()) as url:  # answers 404 to /livez
+        line = _one_line_error(capsys, ["sim", "--scenario", SCENARIO, "--url", url])
+    assert line == f"aras sim: --url {url}: GET /livez answered 404, not an ARAS service"
+
+
+def test_replicas_are_refused_beside_a_given_service(capsys):
     given = ["--url", "http://127.0.0.1:9", "--replicas", "2"]
-    for command in (["sim", "--scenario", scenario, *given], ["eval", *given]):
-        with pytest.raises(SystemExit, match=r"--replicas .* cannot be given with --url"):
-            main(command)
+    for command in (["sim", "--scenario", SCENARIO, *given], ["eval", *given]):
+        line = _one_line_error(capsys, command)
+        assert line.endswith("--replicas starts services for the run; it cannot be given with --url")
 
 
 def test_eval_drives_a_job_per_core_by_default_but_sim_one_trial_at_a_time():

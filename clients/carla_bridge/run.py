@@ -59,7 +59,7 @@ def run_carla(
 
 
 def carla_command(args: argparse.Namespace) -> int:
-    """``aras carla``: one line on stderr and exit status 1 when CARLA (package, server, blueprint) is missing."""
+    """``aras carla``: one line on stderr and exit status 2 when CARLA (package, server, blueprint) is missing."""
     try:
         spawn_point = parse_spawn_point(args.spawn_point)
     except ValueError as error:
@@ -81,7 +81,7 @@ def carla_command(args: argparse.Namespace) -> int:
                 )
     except CarlaUnavailableError as error:
         print(f"aras carla: {error}", file=sys.stderr)
-        return 1
+        return 2
     if args.out is not None:
         from clients.sim.evaluate import write_results
 

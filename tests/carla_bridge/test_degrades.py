@@ -1,4 +1,4 @@
-"""``aras carla`` without the carla package or without a server: one line on stderr, a non-zero exit, and no
+"""``aras carla`` without the carla package or without a server: one line on stderr, exit status 2, and no
 service started."""
 
 from __future__ import annotations
@@ -41,19 +41,19 @@ def _one_line(capsys: pytest.CaptureFixture[str]) -> str:
     return lines[0]
 
 
-def test_no_server_reachable_is_one_line_and_a_non_zero_exit(capsys: pytest.CaptureFixture[str]):
+def test_no_server_reachable_is_one_line_and_exit_status_2(capsys: pytest.CaptureFixture[str]):
     port = _closed_port()
     argv = ["carla", "--scenario", SCENARIO, "--port", str(port), "--timeout", "0.5"]
-    assert main(argv) == 1
+    assert main(argv) == 2
     line = _one_line(capsys)
     assert line.startswith(f"aras carla: no CARLA server reachable at 127.0.0.1:{port}")
 
 
-def test_without_the_carla_package_it_is_one_line_and_a_non_zero_exit(
+def test_without_the_carla_package_it_is_one_line_and_exit_status_2(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ):
     monkeypatch.setitem(sys.modules, "carla", None)  # what `import carla` meets when the extra is not installed
-    assert main(["carla", "--scenario", SCENARIO]) == 1
+    assert main(["carla", "--scenario", SCENARIO]) == 2
     assert _one_line(capsys) == "aras carla: the carla package is not installed (pip install -e '.[carla]')"
 
 
