@@ -1,4 +1,7 @@
-"""One error body for every 4xx/5xx: ``{"error": {"code", "message", "field"}}``, and the handlers that make it."""
+"""One error body for every 4xx/5xx: ``{"error": {"code", "message", "field"}}``, and the handlers that make it.
+
+The catch-all 500 is ObservabilityMiddleware's (service/api/middleware.py): there it carries the request id and
+leaves a keep-alive connection open."""
 
 from __future__ import annotations
 
@@ -122,9 +125,3 @@ def install_error_handlers(app: FastAPI) -> None:
     async def http_error(_: Request, error: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(error.status_code, "http_error")
         return error_response(error.status_code, code, str(error.detail), None, getattr(error, "headers", None))
-
-    @app.exception_handler(Exception)
-    async def unexpected(_: Request, error: Exception) -> JSONResponse:
-        log.exception("unexpected error")
-        message = "internal error; the request id in X-Request-ID finds it in the logs"
-        return error_response(500, "internal_error", message, None)

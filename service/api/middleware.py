@@ -126,8 +126,12 @@ class InFlightLimitMiddleware:
 
 
 class ObservabilityMiddleware:
-    """``X-Request-ID`` on every response (the client's when it sent a sane one), a JSON access log line, and
-    request counts and latency per route template and status."""
+    """``X-Request-ID`` on every response (the client's when it sent a sane one), a JSON access log line,
+    request counts and latency per route template and status, and the catch-all 500.
+
+    The catch-all is here rather than an exception handler: Starlette runs a handler for ``Exception`` outside
+    every middleware, so its answer would lack the request id, and it re-raises to the server, which then drops
+    the client's keep-alive connection."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app, self.metrics = app, metrics
@@ -141,16 +145,27 @@ class ObservabilityMiddleware:
         token = request_id.set(rid)
         started = time.perf_counter()
         status = 500
+        started_response = False
 
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started_response
             if message["type"] == "http.response.start":
                 status = message["status"]
+                started_response = True
                 message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
             await send(message)
 
         try:
             await self.app(scope, receive, send_with_id)
+        except Exception:
+            if started_response:
+                raise  # too late to answer: the server ends the connection
+            log.exception("unexpected error")
+            start, body = _error_message(
+                500, "internal_error", "internal error; the request id in X-Request-ID finds it in the logs"
+            )
+            await send_with_id(start)
+            await send_with_id({"type": "http.response.body", "body": body})
         finally:
             elapsed = time.perf_counter() - started
             route = scope.get("route")
