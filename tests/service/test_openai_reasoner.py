@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
-import time
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -221,19 +221,20 @@ def test_429_with_retry_after_is_retried(stub: Stub) -> None:
 
 def test_a_retry_after_past_the_deadline_is_not_waited_for(stub: Stub) -> None:
     stub.script = [error(503, **{"Retry-After": "30"}), answer(GOOD)]
-    started = time.monotonic()
     result = ask(reasoner(stub.url, timeout_s=1.0))
-    assert time.monotonic() - started < 0.9
+    # Had it slept on the Retry-After, the deadline would have cut the sleep short: "timed out after 1 s".
     assert result.degraded
     assert result.degraded_reason == "HTTP 503 after 1 attempt; a retry in 30 s would pass the 1 s deadline"
     checked(stub, 1)
 
 
 def test_slower_than_the_timeout_is_degraded(stub: Stub) -> None:
-    stub.script = [Reply(content=json.dumps(GOOD), delay_s=0.5)]
-    started = time.monotonic()
-    result = ask(reasoner(stub.url, timeout_s=0.2))
-    assert time.monotonic() - started < 0.45
+    held = threading.Event()
+    stub.script = [Reply(content=json.dumps(GOOD), held=held)]
+    try:
+        result = ask(reasoner(stub.url, timeout_s=0.2))  # the stub answers only after this returns
+    finally:
+        held.set()
     assert result.degraded and result.hazards == []
     assert result.degraded_reason == "timed out after 0.2 s"
     checked(stub, 1)

@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-import time
 from collections.abc import AsyncIterator, Coroutine, Mapping, Sequence
 from functools import partial
 from typing import Any
@@ -161,11 +160,10 @@ def test_a_batch_closes_as_soon_as_it_is_full() -> None:
     backend = Backend()
 
     async def main() -> None:
-        async with started(backend, ["cpu"], max_batch=2, max_wait_s=WAIT_S) as pool:
-            began = time.monotonic()
+        # A window far past the jobs' deadlines: had the batch sat it out, they would fail with DeadlineExceeded.
+        async with started(backend, ["cpu"], max_batch=2, max_wait_s=3600.0) as pool:
             first = await admit(pool.submit("plan", 1, WAIT_S))
             assert await asyncio.gather(*first, pool.submit("plan", 2, WAIT_S)) == [2, 4]
-            assert time.monotonic() - began < WAIT_S / 2  # did not sit out the window
 
     run(main())
     assert backend.batches() == [("plan", [1, 2])]
@@ -249,10 +247,9 @@ def test_a_job_past_its_deadline_fails_promptly_and_is_never_run() -> None:
     async def main() -> None:
         async with started(backend, ["cpu"]) as pool:
             tasks = await held(backend, pool, 0)
-            began = time.monotonic()
+            # The worker is held until the gate opens below, so the job could only fail by its own deadline.
             with pytest.raises(DeadlineExceeded, match=r"within 0\.05s"):
                 await pool.submit("plan", 1, 0.05)
-            assert time.monotonic() - began < 1.0
             (cancelled,) = await admit(pool.submit("plan", 2, WAIT_S))
             cancelled.cancel()
             with pytest.raises(asyncio.CancelledError):
@@ -334,9 +331,7 @@ def test_stop_returns_despite_a_stuck_handler_and_fails_pending_jobs() -> None:
         async with started(backend, ["cpu"], metrics, stop_timeout_s=0.2) as pool:
             tasks = await held(backend, pool, 0)
             tasks += await admit(pool.submit("plan", 1, WAIT_S))
-            began = time.monotonic()
-            await pool.stop()
-            assert time.monotonic() - began < 2.0
+            await asyncio.wait_for(pool.stop(), WAIT_S)  # the handler stays stuck: only stop's own timeout ends it
             for task in tasks:
                 with pytest.raises(WorkerUnavailable, match="stopping"):
                     await task

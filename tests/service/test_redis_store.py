@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 import uuid
 from collections.abc import Awaitable, Callable
@@ -44,10 +45,15 @@ def test_values_are_stored_with_a_millisecond_ttl(redis_url: str) -> None:
     async def scenario(store: RedisStore, raw: redis.asyncio.Redis, prefix: str) -> None:
         assert await store.ping()
         assert await store.get("k") is None
-        await store.set("k", b"\x00value", ttl_s=0.2)
+        # A TTL no slow machine outlives during the test, with a fraction of a second that a TTL in whole seconds
+        # would lose: its absolute expiry lies between the clock read before and after the SET, plus 30.125 s.
+        before_ms = time.time() * 1000
+        await store.set("k", b"\x00value", ttl_s=30.125)
+        after_ms = time.time() * 1000
         assert await store.get("k") == b"\x00value"
         assert await raw.keys(prefix + "*") == [(prefix + "v:k").encode()]
-        assert 0 < await raw.pttl(prefix + "v:k") <= 200
+        expires_ms = await raw.pexpiretime(prefix + "v:k")
+        assert math.floor(before_ms) + 30_125 <= expires_ms <= math.ceil(after_ms) + 30_125
 
     run_on_redis(redis_url, scenario)
 

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi import FastAPI, Request, Response
 
 MODEL = "stub-vlm-7b"
+HOLD_LIMIT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -20,7 +22,9 @@ class Reply:
     content: str | None = None
     body: object = None
     headers: dict[str, str] = field(default_factory=dict)
-    delay_s: float = 0.0
+    held: threading.Event | None = None
+    """When given, the answer waits until the test sets it (at most ``HOLD_LIMIT_S``): a reply that never comes
+    in time, with no clock in the test."""
 
 
 def answer(content: object) -> Reply:
@@ -52,8 +56,8 @@ def stub_app(stub: Stub) -> FastAPI:
         if not stub.script:
             return Response(status_code=599, content="the test's script has run out")
         reply = stub.script.pop(0)
-        if reply.delay_s:
-            await asyncio.sleep(reply.delay_s)  # the timeout test: slower than the reasoner's deadline
+        if reply.held is not None:
+            await asyncio.to_thread(reply.held.wait, HOLD_LIMIT_S)
         body = reply.body
         if reply.content is not None:
             message = {"role": "assistant", "content": reply.content}
