@@ -7,14 +7,13 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import httpx
-import numpy as np
 
 from clients.credentials import Credentials
+from clients.sim.figures import trajectory_figure
 from clients.sim.loop import METHODS, LoopSettings, Method
 from clients.sim.run import drive_cells, service_url, service_urls, sim_report
-from clients.sim.scenario import SCENARIO_DIR, Scenario, load_scenario
+from clients.sim.scenario import SCENARIO_DIR, load_scenario
 from clients.sim.triptych import write_triptychs
 
 PAPER_SCENARIOS = (
@@ -85,41 +84,6 @@ def table(report: dict[str, object]) -> str:
             cells.append(f"{causes['perception-miss']}/{causes['late']}/{causes['planning']}".rjust(22))
         lines.append(f"{'fails miss/late/plan':<22}{method:<8}" + "".join(cells))
     return "\n".join(lines)
-
-
-def trajectory_figure(scenario: Scenario, entries: Sequence[dict[str, object]], path: Path, scale: int = 12) -> Path:
-    """Every trial's path over the road, one colour per method, hazards drawn where they were (trial 0's draw)."""
-    trial = scenario.trial(0)
-    road = trial.world.road
-    s = np.linspace(0.0, road.length_m, 400)
-    width_px = int(road.length_m * scale) + 40
-    lateral = (road.right_edge_m - road.shoulder_m, road.left_edge_m + road.shoulder_m)
-    height_px = int((lateral[1] - lateral[0]) * scale * 3) + 40
-    image = np.full((height_px, width_px, 3), 235, np.uint8)
-
-    def pixel(s_m: np.ndarray, offset_m: np.ndarray) -> np.ndarray:
-        """Along the road to the right, left of the road up; lateral distances drawn 3× to be readable."""
-        return np.stack((20 + s_m * scale, 20 + (lateral[1] - offset_m) * scale * 3), axis=-1).astype(np.int32)
-
-    for offset, colour in ((road.right_edge_m, (60, 60, 60)), (road.left_edge_m, (60, 60, 60))):
-        cv2.polylines(image, [pixel(s, np.full_like(s, offset))], False, colour, 2)
-    for hazard in trial.world.hazards:
-        hs, ho = road.to_road(np.array([hazard.x]), np.array([hazard.y]))
-        center = tuple(int(v) for v in pixel(hs, ho)[0])
-        axes = (max(1, int(hazard.semi_x * scale)), max(1, int(hazard.semi_y * scale * 3)))
-        cv2.ellipse(image, center, axes, 0, 0, 360, (40, 40, 160), -1)
-    colours = {"dwa": (200, 120, 0), "no-vlm": (0, 160, 0), "full": (0, 0, 220)}
-    for entry in entries:
-        for detail in entry.get("paths", []):  # type: ignore[union-attr]
-            xs, ys = np.asarray(detail["x"]), np.asarray(detail["y"])
-            ps, po = road.to_road(xs, ys)
-            cv2.polylines(image, [pixel(ps, po)], False, colours.get(str(entry["method"]), (0, 0, 0)), 1)
-    for row, method in enumerate(dict.fromkeys(str(entry["method"]) for entry in entries)):
-        origin = (24, 16 + 16 * row)
-        cv2.putText(image, method, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours.get(method, (0, 0, 0)), 1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), image)
-    return path
 
 
 def write_results(report: dict[str, object], out_dir: Path) -> list[Path]:
