@@ -1,4 +1,4 @@
-"""The layers point one way (docs/DESIGN.md, "Layers"): the import graph of service/ and clients/, built from
+"""The layers point one way (docs/DESIGN.md §2): the import graph of service/ and clients/, built from
 the source with ast (deferred imports inside functions included), has no circle and no arrow to a higher layer,
 and the engine (service/core) imports nothing but itself, the standard library, numpy, torch and cv2."""
 

@@ -1,4 +1,4 @@
-"""Conversions between CARLA's frames and encodings and ours (DESIGN.md §3): the one module that knows both.
+"""Conversions between CARLA's frames and encodings and ours (docs/DESIGN.md §3): the one module that knows both.
 
 CARLA (Unreal Engine 4) is left-handed: x forward, y right, z up, metres; a rotation is UE4's (pitch, yaw, roll) in
 degrees, composed as CARLA's ``Transform.get_matrix``. Ours is right-handed: x forward, y left, z up. A scenario's

@@ -1,4 +1,4 @@
-"""The simulated world: one road (straight or a constant-radius arc) and the hazards on it, in DESIGN.md §3 frames.
+"""The simulated world: one road (straight or a constant-radius arc) and the hazards on it, in docs/DESIGN.md §3 frames.
 
 Road coordinates: ``s`` is arc length along the reference line, the centre of lane 0 (the bike's, right-hand lane),
 starting at the world origin heading +x; ``offset`` is the signed distance from that line, > 0 to the left. Lane 0

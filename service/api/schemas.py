@@ -1,4 +1,4 @@
-"""Request and response models of the HTTP contract (DESIGN.md §4). Requests are strict: a JSON ``false`` is not
+"""Request and response models of the HTTP contract (docs/DESIGN.md §4). Requests are strict: a JSON ``false`` is not
 the number 0, numbers must be finite, and unknown fields are refused so that typos never pass silently."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Pinhole camera geometry in the frames of DESIGN.md §3.
+"""Pinhole camera geometry in the frames of docs/DESIGN.md §3.
 
 World: x forward, y left, z up (metres). Camera: OpenCV (x right, y down, z forward).
 ``Extrinsics`` is the world→camera transform ``T_cw``; pixels are ``(u, v)`` = (column, row).
