@@ -81,7 +81,7 @@ def page(browser: Browser) -> Iterator[Page]:
 
 
 def screenshot(page: Page, tmp_path: Path, name: str) -> Path:
-    """A PNG of the whole page under tmp_path; also docs/NAME when ARAS_WRITE_SCREENSHOTS=1 (for the README)."""
+    """A PNG of the whole page under tmp_path; also docs/NAME when ARAS_WRITE_SCREENSHOTS=1."""
     path = tmp_path / name
     page.screenshot(path=str(path), full_page=True)
     if os.environ.get("ARAS_WRITE_SCREENSHOTS") == "1":
