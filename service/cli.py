@@ -47,6 +47,13 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         "map while this frame's is made)",
     )
     parser.add_argument(
+        "--latency",
+        default="measured",
+        help="how the service's time is charged to the bike: measured (each request's round trip, the default), "
+        "fixed:MS (every /riskmap and /plan round trip counts MS ms: reproducible), none (the world waits for "
+        "every answer); see clients/sim/latency.py",
+    )
+    parser.add_argument(
         "--jobs",
         type=_positive_int,
         default=default_jobs,
@@ -83,11 +90,18 @@ def _positive_int(text: str) -> int:
 
 
 def _loop_settings(args: argparse.Namespace, keys: Credentials | None = None) -> LoopSettings:
+    from clients.sim.latency import LatencyMode
     from clients.sim.loop import LoopSettings
 
     if args.riskmap_every < 1:
         raise SystemExit("aras: --riskmap-every must be >= 1")
-    settings = LoopSettings(riskmap_every=args.riskmap_every, pipeline=not args.sequential, depth=args.depth)
+    try:
+        latency = LatencyMode.parse(args.latency)
+    except ValueError as error:
+        raise SystemExit(f"aras: --latency: {error}") from None
+    settings = LoopSettings(
+        riskmap_every=args.riskmap_every, pipeline=not args.sequential, depth=args.depth, latency=latency
+    )
     return settings if keys is None else dataclasses.replace(settings, credentials=keys)
 
 

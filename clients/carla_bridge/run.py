@@ -55,7 +55,7 @@ def run_carla(
     if progress:
         print(file=sys.stderr)
     carla = {"anchor": asdict(stage.anchor), "unshown_hazards": props.unshown(_hazard_kinds(scenario))}
-    return sim_report(scenario, scenario_path, method, outcomes) | {"carla": carla}
+    return sim_report(scenario, scenario_path, method, outcomes, settings) | {"carla": carla}
 
 
 def carla_command(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 from clients.sim.attribution import CAUSES
 from clients.sim.generate import HELD_OUT_SEEDS, generate_scenario
+from clients.sim.latency import LatencyMode, action_cell, latency_summary
 from clients.sim.loop import ALL_METHODS, LoopSettings, Method, TrialOutcome
 from clients.sim.run import drive_cells, service_urls
 from clients.sim.world import truth_label
@@ -54,11 +55,11 @@ def run_benchmark(
             "trials_per_scenario": trials,
             "depth": settings.depth,
         },
-        "methods": {method: method_summary(results) for method, results in by_method.items()},
+        "methods": {method: method_summary(results, settings.latency) for method, results in by_method.items()},
     }
 
 
-def method_summary(outcomes: Sequence[TrialOutcome]) -> dict[str, object]:
+def method_summary(outcomes: Sequence[TrialOutcome], latency: LatencyMode = LatencyMode()) -> dict[str, object]:
     """One method's figures over its trials (module docstring)."""
     metrics = [outcome.metrics for outcome in outcomes]
     causes = Counter(outcome.attribution.cause for outcome in outcomes if outcome.attribution.cause is not None)
@@ -78,6 +79,7 @@ def method_summary(outcomes: Sequence[TrialOutcome]) -> dict[str, object]:
         "clearance_m": _finite_mean([m.clearance_m for m in metrics]),
         "off_road_rate": statistics.fmean(m.off_road_m > 0 for m in metrics),
         "failure_causes": {cause: causes.get(cause, 0) for cause in CAUSES},
+        "latency": latency_summary(latency, [outcome.latency for outcome in outcomes]),
         "by_kind": {
             label: {
                 "hazards": len(values["avoided"]),
@@ -102,7 +104,7 @@ def benchmark_table(report: dict[str, object]) -> str:
     lines = [
         f"held-out seeds {first}-{last} ({meta['scenarios']} scenarios), {meta['trials_per_scenario']} trial(s) "
         f"each, depth sensor: {meta['depth']}; oracle = ground-truth masks, an upper bound, not a method",
-        f"{'method':<8}{'success':>9}{'exposure m':>12}{'clearance m':>13}{'off-road':>10}"
+        f"{'method':<8}{'success':>9}{'exposure m':>12}{'clearance m':>13}{'off-road':>10}{'action ms':>12}"
         + "".join(f"{cause:>17}" for cause in CAUSES),
     ]
     for method, summary in methods.items():
@@ -110,7 +112,7 @@ def benchmark_table(report: dict[str, object]) -> str:
         lines.append(
             f"{method:<8}{float(summary['success_rate']):>9.0%}{float(summary['exposure_distance_m']):>12.2f}"
             f"{float(summary['clearance_m']):>13.2f}{float(summary['off_road_rate']):>10.0%}"
-            + "".join(f"{causes[cause]:>17}" for cause in CAUSES)
+            f"{action_cell(summary['latency']):>12}" + "".join(f"{causes[cause]:>17}" for cause in CAUSES)  # type: ignore[arg-type]
         )
     labels = sorted({label for summary in methods.values() for label in summary["by_kind"]})  # type: ignore[attr-defined]
     lines.append("hazards kept clear of, by kind (median metres ahead when first on a risk map)")

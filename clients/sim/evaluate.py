@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 
 from clients.credentials import Credentials
+from clients.sim.latency import action_cell, charged_text
 from clients.sim.loop import METHODS, LoopSettings, Method
 from clients.sim.run import drive_cells, service_url, service_urls, sim_report
 from clients.sim.scenario import Scenario, load_scenario
@@ -47,8 +48,7 @@ def run_eval(
     with service_urls(urls, replicas) as bases:
         outcomes = drive_cells(bases, cells, jobs, settings, progress_label="aras eval" if progress else None)
     entries = [
-        sim_report(scenario, path, method, cell, settings.depth)
-        for (path, scenario, method), cell in zip(pairs, outcomes)
+        sim_report(scenario, path, method, cell, settings) for (path, scenario, method), cell in zip(pairs, outcomes)
     ]
     return {"entries": entries, "paper_table_i": PAPER_TABLE_I}
 
@@ -67,7 +67,11 @@ def table(report: dict[str, object]) -> str:
     by_key = {(str(e["scenario"]), str(e["method"])): e for e in entries}
     header = "".join(f"{'ours / paper · ' + str(index + 1):>22}" for index in range(len(scenarios)))
     depths = sorted({str(e["depth"]) for e in entries})
-    lines = [f"depth sensor: {', '.join(depths)}; the paper's: CARLA's depth camera (ideal)"]
+    charged = sorted({charged_text(e["latency"]) for e in entries})  # type: ignore[arg-type]
+    lines = [
+        f"depth sensor: {', '.join(depths)}; the paper's: CARLA's depth camera (ideal); service latency: "
+        + ", ".join(charged)
+    ]
     lines.append(f"{'metric':<22}{'method':<8}{header}")
     rows = (("success_rate", True), ("exposure_distance_m", False), ("clearance_m", False), ("off_road_rate", True))
     for metric, percent in rows:
@@ -79,6 +83,9 @@ def table(report: dict[str, object]) -> str:
                 theirs = paper[index] if index < len(paper) and scenario.startswith("paper-") else None
                 cells.append(f"{_cell(ours, percent) + ' / ' + _cell(theirs, percent):>22}")
             lines.append(f"{metric:<22}{method:<8}" + "".join(cells))
+    for method in methods:  # frame capture -> the recommendation acting (clients/sim/latency.py)
+        cells = [f"{action_cell(by_key[(scenario, method)]['latency']):>22}" for scenario in scenarios]  # type: ignore[arg-type]
+        lines.append(f"{'action ms p50/p99':<22}{method:<8}" + "".join(cells))
     for method in methods:  # why trials failed: perception miss / late / planning (clients/sim/attribution.py)
         cells = []
         for scenario in scenarios:

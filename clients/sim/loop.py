@@ -25,6 +25,7 @@ from clients.credentials import Credentials
 from clients.sim.attribution import SIGHTING_EVERY, Attribution, Sighting, attribute, map_coverage
 from clients.sim.bike import BikeState, TruthBike
 from clients.sim.connection import Pending, ServiceConnection, Uploads
+from clients.sim.latency import TIME_EPS_S, LatencyMode, LatencySamples, Timeline
 from clients.sim.metrics import TrialMetrics, TrialRecord, trial_metrics
 from clients.sim.render import CameraPose, Frame, Renderer
 from clients.sim.rider import Rider
@@ -80,6 +81,9 @@ class LoopSettings:
     """On a bend, how far ahead on the route /plan's goal lies, in seconds at the bike's speed
     (``Route.steering_goal``): the planner's default horizon, so that the rollouts that follow the bend end nearest
     it."""
+    latency: LatencyMode = field(default_factory=LatencyMode)
+    """How the service's time is charged to the bike (clients/sim/latency.py): measured round trips by default;
+    ``none``: the world waits for every answer."""
 
 
 class Environment(Protocol):
@@ -180,6 +184,7 @@ class TrialOutcome:
     metrics: TrialMetrics
     record: TrialRecord
     attribution: Attribution
+    latency: LatencySamples = field(default_factory=LatencySamples)
 
 
 def _number(value: float) -> str:
@@ -331,11 +336,14 @@ class ClosedLoop:
         frame: Frame,
         state: BikeState,
         method: Method,
-        scene_id: str,
+        scene_prefix: str,
+        t: float,
         hazards: Sequence[Hazard],
         with_png: bool,
     ) -> Pending:
+        """The frame's /riskmap: its scene is the trial's ``scene_s``-long stretch at ``t``."""
         mode = "no-vlm" if method == "no-vlm" else "full"
+        scene_id = f"{scene_prefix}-{int(t // self.settings.scene_s)}"
         fields = riskmap_fields(frame, state, mode, scene_id, with_png)
         if method == "oracle":  # the one place a method is given ground truth, and why it is only a bound
             extra_fields, extra_files = oracle_request(frame, hazards)
@@ -360,8 +368,84 @@ class ClosedLoop:
             raise
 
     def _drive(self, environment: Environment, method: Method, rider: Rider, scene_prefix: str) -> TrialOutcome:
+        trial = _TrialLog(environment, self.settings)
+        if self.settings.latency.charged:
+            samples = self._drive_charged(environment, method, rider, scene_prefix, trial)
+        else:
+            samples = self._drive_waiting(environment, method, rider, scene_prefix, trial)
+        return trial.outcome(method != "dwa", samples)
+
+    def _drive_charged(
+        self, environment: Environment, method: Method, rider: Rider, scene_prefix: str, trial: _TrialLog
+    ) -> LatencySamples:
+        """The world advances on every tick; a cycle starts when the client is free (clients/sim/latency.py), its
+        requests are made one after the other, each timed alone, and its recommendation is queued for when it
+        would have arrived."""
         settings = self.settings
-        desired = settings.desired_speed_mps or max(environment.state().v, 1.0)
+        latency = settings.latency
+        timeline = Timeline(settings.dt_s, settings.pipeline)
+        uses_maps = method != "dwa"
+        riskmap: dict[str, Any] | None = None
+        map_frame: Frame | None = None
+        map_captured: float | None = None
+        in_flight: list[tuple[float, float]] = []
+        """(ready at, captured at) of the maps made and not yet back, in simulated time."""
+        held_captured: float | None = None
+        steer_rate: float | None = None
+        action_ms: list[float] = []
+        map_age_ms: list[float] = []
+        cycles = 0
+        state = environment.state()
+        for step in range(trial.steps):
+            t = step * settings.dt_s
+            if timeline.may_start(t):
+                makes_map = uses_maps and cycles % settings.riskmap_every == 0
+                frame = environment.observe() if makes_map or self.on_step is not None else None
+                map_s = None
+                if makes_map:
+                    assert frame is not None
+                    uploads = riskmap_files(frame, environment.jpeg_quality)
+                    looks = trial.maps_sent % SIGHTING_EVERY == 0
+                    sent = time.perf_counter()
+                    mapping = self._send_riskmap(
+                        uploads, frame, state, method, scene_prefix, t, environment.hazards, looks
+                    )
+                    riskmap = trial.read_map(mapping, frame, state, t)
+                    map_s = latency.round_trip_s(time.perf_counter() - sent)
+                    map_frame, map_captured = frame, t
+                cycles += 1
+                shown = map_frame or frame  # /plan samples the map in the camera of the frame it was made from
+                camera = shown.camera if shown is not None else environment.camera()
+                riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
+                goal = trial.route.steering_goal(state, settings.route_lookahead_s)
+                body = plan_body(state, goal, camera, riskmap_id, trial.desired, steer_rate)
+                sent = time.perf_counter()
+                answer = self._plans.post_json("/plan", body)
+                cycle = timeline.charge(t, map_s, latency.round_trip_s(time.perf_counter() - sent))
+                if cycle.map_ready_s is not None:
+                    in_flight.append((cycle.map_ready_s, t))
+                accel, steer_rate = answer["a"], answer["delta_dot"]
+                if self.on_step is not None:
+                    assert shown is not None  # frames are drawn for an observer
+                    self.on_step(StepView(scene_prefix, step, shown, body, riskmap, answer))
+                rider.recommend(cycle.effect_s, accel, steer_rate)
+                action_ms.append((cycle.effect_s - (t if map_captured is None else map_captured)) * 1e3)
+            while in_flight and in_flight[0][0] <= t + TIME_EPS_S:
+                held_captured = in_flight.pop(0)[1]
+            if held_captured is not None:
+                map_age_ms.append((t - held_captured) * 1e3)
+            previous_yaw = state.yaw
+            state = environment.step(*rider.apply(t), settings.dt_s)
+            if trial.log(t, state, previous_yaw):
+                break
+        return LatencySamples(tuple(action_ms), tuple(map_age_ms))
+
+    def _drive_waiting(
+        self, environment: Environment, method: Method, rider: Rider, scene_prefix: str, trial: _TrialLog
+    ) -> LatencySamples:
+        """Latency not charged: every step waits for its answers, however long they take, and a recommendation
+        counts from the step it was planned at."""
+        settings = self.settings
 
         def maps_at(step: int) -> bool:
             return method != "dwa" and step % settings.riskmap_every == 0
@@ -377,25 +461,13 @@ class ClosedLoop:
         def advance(applied: tuple[float, float], step: int) -> Observation:
             return observation(environment.step(*applied, settings.dt_s), step)
 
-        sightings: list[Sighting] = []
-        maps_sent = 0
-
-        def read_map(pending: Pending, frame: Frame, state: BikeState, t: float) -> dict[str, Any]:
-            answer = pending.result()
-            seen = sighting(answer, frame, state, t, len(environment.hazards))
-            if seen is not None:
-                sightings.append(seen)
-            return answer
-
-        route = Route(environment.road, environment.goal)
-        rows: list[tuple[float, ...]] = []
         riskmap: dict[str, Any] | None = None
         map_frame: Frame | None = None
+        map_t: float | None = None
         steer_rate: float | None = None
-        steps = math.ceil(settings.max_time_s / settings.dt_s)
-        started = time.perf_counter()
+        action_ms: list[float] = []
         state, camera, frame, uploads = observation(environment.state(), 0)
-        for step in range(steps):
+        for step in range(trial.steps):
             t = step * settings.dt_s
             # A rider acts on a recommendation only after the reaction delay, so the next state and its frame do
             # not depend on this step's plan: they are made while the service works on this step's requests. The
@@ -403,18 +475,16 @@ class ClosedLoop:
             applied = rider.apply(t) if rider.lags else None
             mapping = None
             if uploads is not None and frame is not None:
-                scene_id = f"{scene_prefix}-{int(t // settings.scene_s)}"
-                looks = maps_sent % SIGHTING_EVERY == 0
-                mapping = self._send_riskmap(uploads, frame, state, method, scene_id, environment.hazards, looks)
-                maps_sent += 1
+                looks = trial.maps_sent % SIGHTING_EVERY == 0
+                mapping = self._send_riskmap(uploads, frame, state, method, scene_prefix, t, environment.hazards, looks)
                 if not settings.pipeline or riskmap is None:  # the first plan waits for a map
-                    riskmap, map_frame, mapping = read_map(mapping, frame, state, t), frame, None
+                    riskmap, map_frame, map_t, mapping = trial.read_map(mapping, frame, state, t), frame, t, None
             # /plan samples the map in the camera of the frame the map was made from.
             planned_in = map_frame or frame
             riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
             plan_camera = camera if planned_in is None else planned_in.camera
-            goal = route.steering_goal(state, settings.route_lookahead_s)
-            body = plan_body(state, goal, plan_camera, riskmap_id, desired, steer_rate)
+            goal = trial.route.steering_goal(state, settings.route_lookahead_s)
+            body = plan_body(state, goal, plan_camera, riskmap_id, trial.desired, steer_rate)
             planning = self._plans.send_json("/plan", body)
             upcoming = None if applied is None else advance(applied, step + 1)
             answer = planning.result()
@@ -423,27 +493,51 @@ class ClosedLoop:
                 assert planned_in is not None  # frames are drawn for an observer
                 self.on_step(StepView(scene_prefix, step, planned_in, body, riskmap, answer))
             rider.recommend(t, accel, steer_rate)
+            action_ms.append((t - (t if map_t is None else map_t)) * 1e3)
             if mapping is not None:  # the next step plans on this frame's map
-                riskmap, map_frame = read_map(mapping, frame, state, t), frame
+                riskmap, map_frame, map_t = trial.read_map(mapping, frame, state, t), frame, t
             previous_yaw = state.yaw
             state, camera, frame, uploads = upcoming if upcoming is not None else advance(rider.apply(t), step + 1)
-            yaw_rate = (state.yaw - previous_yaw) / settings.dt_s
-            rows.append(
-                (
-                    t + settings.dt_s,
-                    state.x,
-                    state.y,
-                    state.yaw,
-                    state.v,
-                    state.lean,
-                    state.steer,
-                    state.v * yaw_rate,
-                )
-            )
-            if route.ends_trial(state):
+            if trial.log(t, state, previous_yaw):
                 break
-        wall = time.perf_counter() - started
-        columns = list(zip(*rows))
+        return LatencySamples(tuple(action_ms))
+
+
+class _TrialLog:
+    """What both ways of driving a trial share: its route and wanted speed, the states ridden, the sightings of
+    its maps, and the outcome they make."""
+
+    def __init__(self, environment: Environment, settings: LoopSettings) -> None:
+        self.environment = environment
+        self.dt_s = settings.dt_s
+        self.desired = settings.desired_speed_mps or max(environment.state().v, 1.0)
+        self.route = Route(environment.road, environment.goal)
+        self.steps = math.ceil(settings.max_time_s / settings.dt_s)
+        self.rows: list[tuple[float, ...]] = []
+        self.sightings: list[Sighting] = []
+        self.maps_sent = 0
+        self.started = time.perf_counter()
+
+    def read_map(self, pending: Pending, frame: Frame, state: BikeState, t: float) -> dict[str, Any]:
+        answer = pending.result()
+        self.maps_sent += 1
+        seen = sighting(answer, frame, state, t, len(self.environment.hazards))
+        if seen is not None:
+            self.sightings.append(seen)
+        return answer
+
+    def log(self, t: float, state: BikeState, previous_yaw: float) -> bool:
+        """Record the state reached at ``t + dt``; whether the trial ends there."""
+        yaw_rate = (state.yaw - previous_yaw) / self.dt_s
+        self.rows.append(
+            (t + self.dt_s, state.x, state.y, state.yaw, state.v, state.lean, state.steer, state.v * yaw_rate)
+        )
+        return self.route.ends_trial(state)
+
+    def outcome(self, uses_maps: bool, latency: LatencySamples) -> TrialOutcome:
+        environment = self.environment
+        wall = time.perf_counter() - self.started
+        columns = list(zip(*self.rows))
         record = TrialRecord(
             t=list(columns[0]),
             x=list(columns[1]),
@@ -457,15 +551,15 @@ class ClosedLoop:
             hazards=environment.hazards,
             road=environment.road,
             wall_time_s=wall,
-            steps=len(rows),
+            steps=len(self.rows),
         )
         metrics = trial_metrics(record, environment.params)
         attribution = attribute(
             environment.road,
             environment.hazards,
-            sightings,
+            self.sightings,
             metrics.first_contact_t_s,
-            method != "dwa",
+            uses_maps,
             environment.params,
         )
-        return TrialOutcome(metrics, record, attribution)
+        return TrialOutcome(metrics, record, attribution, latency)

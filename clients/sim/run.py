@@ -11,10 +11,10 @@ from pathlib import Path
 
 from clients.credentials import Credentials
 from clients.sim.attribution import summarize
+from clients.sim.latency import action_cell, charged_text, latency_summary
 from clients.sim.loop import LoopSettings, Method, TrialOutcome
 from clients.sim.metrics import aggregate
 from clients.sim.scenario import Scenario, load_scenario
-from clients.sim.sensors import DepthModel
 from clients.sim.slots import job_slots
 
 
@@ -63,7 +63,7 @@ def run_sim(
     label = f"{scenario.name} {method}" if progress else None
     with service_urls(urls, replicas, settings.credentials) as bases:
         outcomes = drive_trials(bases, scenario, method, count, jobs, settings, publish, label)
-    return sim_report(scenario, scenario_path, method, outcomes, settings.depth)
+    return sim_report(scenario, scenario_path, method, outcomes, settings)
 
 
 def drive_trials(
@@ -107,16 +107,18 @@ def sim_report(
     scenario_path: str | Path,
     method: Method,
     outcomes: Sequence[TrialOutcome],
-    depth: DepthModel = "ideal",
+    settings: LoopSettings = LoopSettings(),
 ) -> dict[str, object]:
-    """One scenario × method: the aggregate metrics, the failure causes and detection ranges
-    (clients/sim/attribution.py), every trial's metrics and attribution, and every trial's path."""
+    """One scenario × method: the aggregate metrics, the latency charged (clients/sim/latency.py), the failure
+    causes and detection ranges (clients/sim/attribution.py), every trial's metrics and attribution, and every
+    trial's path."""
     return {
         "scenario": scenario.name,
         "path": str(scenario_path),
         "method": method,
         "seed": scenario.seed,
-        "depth": depth,
+        "depth": settings.depth,
+        "latency": latency_summary(settings.latency, [outcome.latency for outcome in outcomes]),
         **aggregate([outcome.metrics for outcome in outcomes]),
         **summarize([o.attribution for o in outcomes], [o.record.hazards for o in outcomes]),
         "trials_detail": [asdict(outcome.metrics) | asdict(outcome.attribution) for outcome in outcomes],
@@ -133,7 +135,8 @@ def print_summary(report: dict[str, object], as_json: bool) -> None:
         f"{report['scenario']} · {report['method']}: success {float(report['success_rate']):.0%} over "
         f"{report['trials']} trials ({report['depth']} depth), exposure "
         f"{float(report['exposure_distance_m']):.2f} m, clearance {float(report['clearance_m']):.2f} m, off the "
-        f"asphalt in {float(report['off_road_rate']):.0%} of trials, {float(report['control_hz']):.1f} steps/s"
+        f"asphalt in {float(report['off_road_rate']):.0%} of trials, {float(report['control_hz']):.1f} steps/s, "
+        f"action latency p50/p99 {action_cell(report['latency'])} ms, {charged_text(report['latency'])}"  # type: ignore[arg-type]
         + (f"; failures: {causes}" if causes else "")
         + (" [oracle: ground-truth masks, an upper bound, not a method]" if report["method"] == "oracle" else "")
     )

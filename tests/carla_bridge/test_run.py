@@ -12,6 +12,7 @@ from clients.carla_bridge.frames import UePose
 from clients.carla_bridge.props import PropChoice
 from clients.carla_bridge.run import run_carla
 from clients.sim.evaluate import write_results
+from clients.sim.latency import LatencyMode
 from clients.sim.loop import LoopSettings
 from clients.sim.run import print_summary
 from clients.sim.scenario import load_scenario
@@ -40,7 +41,8 @@ def test_a_short_carla_run_goes_through_the_service_and_reports_like_aras_sim(tm
     stage = FakeStage(UePose(10.0, 20.0, 0.3, yaw=45.0))
     props = PropChoice(pothole="static.prop.mypothole")
     with StubService(service) as stub:
-        report = run_carla(scenario, SCENARIO_PATH, "full", 2, stage, stub.url, props, LoopSettings(max_time_s=0.5))
+        settings = LoopSettings(max_time_s=0.5, latency=LatencyMode.parse("fixed:10"))
+        report = run_carla(scenario, SCENARIO_PATH, "full", 2, stage, stub.url, props, settings)
     requests = stub.requests
     assert set(report) >= SIM_REPORT_KEYS and report["trials"] == 2 and report["method"] == "full"
     anchor = {"x": 10.0, "y": 20.0, "z": 0.3, "pitch": 0.0, "yaw": 45.0, "roll": 0.0}

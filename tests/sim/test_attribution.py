@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from clients.sim.attribution import Sighting, ahead_m, attribute, map_coverage, summarize
+from clients.sim.latency import LatencyMode
+from clients.sim.loop import LoopSettings
 from clients.sim.run import run_sim
 from clients.sim.world import Hazard, Road
 from service.cli import main
@@ -87,17 +89,20 @@ def test_ahead_is_measured_along_a_bend_from_the_bikes_front_to_the_hazards_reac
 
 def test_the_oracle_passes_the_puddle_the_full_method_rides_into():
     """Our puddle in a bend: the full method's perception finds the water late or not whole, and it fails; given
-    the renderer's masks through ``segments``, the same fusion and planner keep clear of it."""
+    the renderer's masks through ``segments``, the same fusion and planner keep clear of it. Latency is charged at
+    a fixed 20 ms a request, so the result does not depend on how busy the machine is."""
     scenario = SCENARIOS / "puddle-in-bend-leaned.json"
-    oracle = run_sim(scenario, "oracle", trials=2)
-    full = run_sim(scenario, "full", trials=2)
+    settings = LoopSettings(latency=LatencyMode.parse("fixed:20"))
+    oracle = run_sim(scenario, "oracle", trials=2, settings=settings)
+    full = run_sim(scenario, "full", trials=2, settings=settings)
     assert oracle["success_rate"] == 1.0 and oracle["failure_causes"] == dict.fromkeys(oracle["failure_causes"], 0)
     assert full["success_rate"] < 1.0
     assert oracle["detection_range_m"]["puddle"] > full["detection_range_m"]["puddle"]
 
 
 def test_aras_eval_benchmark_runs_the_held_out_scenarios_and_prints_one_table(tmp_path, capsys):
-    assert main(["eval", "--benchmark", "--count", "1", "--jobs", "1", "--out", str(tmp_path)]) == 0
+    command = ["eval", "--benchmark", "--count", "1", "--jobs", "1", "--latency", "fixed:20", "--out", str(tmp_path)]
+    assert main(command) == 0
     out = capsys.readouterr().out
     assert "held-out seeds 10000-10000 (1 scenarios), 1 trial(s) each, depth sensor: ideal" in out
     for method in ("dwa", "no-vlm", "full", "oracle"):
@@ -107,4 +112,5 @@ def test_aras_eval_benchmark_runs_the_held_out_scenarios_and_prints_one_table(tm
     for summary in report["methods"].values():
         assert summary["trials"] == 1
         assert sum(summary["failure_causes"].values()) == 1 - summary["success_rate"]
+        assert summary["latency"]["charged"] and summary["latency"]["mode"] == "fixed:20"
     assert report["methods"]["dwa"]["failure_causes"]["perception-miss"] == 0

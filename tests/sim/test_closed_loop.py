@@ -18,6 +18,7 @@ import pytest
 from clients.credentials import Credentials
 from clients.sim.bike import BikeState
 from clients.sim.evaluate import run_eval, table, write_results
+from clients.sim.latency import LatencyMode
 from clients.sim.loop import (
     ROUTE_MIN_LOOKAHEAD_M,
     ClosedLoop,
@@ -121,7 +122,8 @@ def test_advancing_the_bike_while_the_service_plans_changes_no_result(short_scen
     one the plain sequential loop drives."""
     scenario = load_scenario(short_scenario)
     paths = []
-    with service_url(None) as base, ClosedLoop(base, LoopSettings(max_time_s=4.0)) as loop:
+    settings = LoopSettings(max_time_s=4.0, latency=LatencyMode("none"))
+    with service_url(None) as base, ClosedLoop(base, settings) as loop:
         for rider_type in (Rider, _PromptRider):
             rng = trial_rng(scenario, 0)
             outcome = loop.drive(SimEnvironment(scenario.trial(0), rng), "full", rider_type(rng=rng), "overlap")
@@ -130,11 +132,12 @@ def test_advancing_the_bike_while_the_service_plans_changes_no_result(short_scen
     assert paths[0] == paths[1] and len(paths[0][0]) > 40
 
 
+@pytest.mark.parametrize("latency", ["none", "fixed:30"])
 def test_plain_dwa_draws_no_frames_and_rides_as_when_they_are_drawn_for_an_observer(
-    short_scenario: Path, monkeypatch: pytest.MonkeyPatch
+    short_scenario: Path, monkeypatch: pytest.MonkeyPatch, latency: str
 ):
     """Plain DWA uses no image, so none is drawn unless an observer shows it; the camera's noise has its own
-    stream, so the trial is the same either way."""
+    stream, so the trial is the same either way (latency charged at a fixed round trip or not)."""
     scenario = load_scenario(short_scenario)
     drawn: list[int] = []
     observe = SimEnvironment.observe
@@ -143,11 +146,13 @@ def test_plain_dwa_draws_no_frames_and_rides_as_when_they_are_drawn_for_an_obser
     with service_url(None) as base:
         for on_step in (None, lambda view: None):
             drawn.clear()
-            with ClosedLoop(base, LoopSettings(max_time_s=3.0), on_step=on_step) as loop:
+            settings = LoopSettings(max_time_s=3.0, latency=LatencyMode.parse(latency))
+            with ClosedLoop(base, settings, on_step=on_step) as loop:
                 outcome = loop.run(scenario, 0, "dwa")
             paths.append((outcome.record.x, outcome.record.y, outcome.record.lean))
             counts.append(len(drawn))
-    assert counts[0] == 0 and counts[1] == len(paths[1][0]) + 1  # every state's frame, the first one's too
+    # Waiting, every state's frame, the first one's too; charged, one a cycle (a 30 ms plan: every tick).
+    assert counts[0] == 0 and counts[1] == len(paths[1][0]) + (1 if latency == "none" else 0)
     assert paths[0] == paths[1] and len(paths[0][0]) == 60
 
 
@@ -219,7 +224,7 @@ def test_cells_driven_from_one_queue_come_back_each_in_its_own_trials(short_scen
     first = load_scenario(short_scenario)
     second = first.model_copy(update={"name": "short-again", "seed": first.seed + 1})
     cells = [(first, "dwa", 2), (second, "full", 1), (first, "no-vlm", 1)]
-    settings = LoopSettings(max_time_s=0.5)
+    settings = LoopSettings(max_time_s=0.5, latency=LatencyMode.parse("fixed:20"))
     with StubService(_stub_service) as stub:
         queued = drive_cells([stub.url], cells, jobs=2, settings=settings)
         with ClosedLoop(stub.url, settings) as loop:
@@ -242,7 +247,9 @@ def _stub_service_with_details(request: StubRequest) -> tuple[int, object]:
 
 
 def test_slot_processes_publish_every_step_to_the_feed(short_scenario: Path):
-    settings = LoopSettings(max_time_s=0.5)
+    """Every plan is published; at a fixed 20 ms a request (the map channel free again before the next tick) a
+    plan is made every step."""
+    settings = LoopSettings(max_time_s=0.5, latency=LatencyMode.parse("fixed:20"))
     with StubService(_stub_service_with_details) as stub:
         (outcomes,) = drive_cells([stub.url], [(load_scenario(short_scenario), "full", 2)], 2, settings, publish=True)
     feed = [request for request in stub.requests if request.path == "/dashboard/feed"]
@@ -347,11 +354,11 @@ def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
 
 @pytest.mark.parametrize("pipeline", [True, False])
 def test_a_pipelined_loop_plans_on_the_previous_frames_map(short_scenario: Path, pipeline: bool):
-    """Pipelined, /riskmap of a frame is made while /plan plans on the map before it; only the first plan waits
-    for its own frame's map. Sequential, every plan has its own frame's map."""
+    """Latency not charged and pipelined, /riskmap of a frame is made while /plan plans on the map before it; only
+    the first plan waits for its own frame's map. Sequential, every plan has its own frame's map."""
     views: list[StepView] = []
     scenario = load_scenario(short_scenario)
-    settings = LoopSettings(max_time_s=1.0, pipeline=pipeline)
+    settings = LoopSettings(max_time_s=1.0, pipeline=pipeline, latency=LatencyMode("none"))
     with service_url(None) as base, ClosedLoop(base, settings, on_step=views.append) as loop:
         loop.run(scenario, 0, "full")
     ids = [view.plan_request["riskmap_id"] for view in views]
@@ -385,3 +392,53 @@ def test_a_bike_that_misses_its_goal_ends_the_trial_where_it_passes_it(short_sce
     assert not outcome.metrics.goal_reached and outcome.metrics.time_to_goal_s is None
     assert record.x[-1] >= start_x + 12.0 > record.x[-2]  # it stopped at the goal's line, not at the time limit
     assert record.t[-1] < 12.0 / speed + 0.1
+
+
+class _RecordingBike(SimEnvironment):
+    """The simulator's bike, recording the commands the rider applied at each tick."""
+
+    def __init__(self, trial, rng) -> None:
+        super().__init__(trial, rng)
+        self.applied: list[float] = []
+
+    def step(self, accel: float, steer_rate: float, dt: float):
+        self.applied.append(accel)
+        return super().step(accel, steer_rate, dt)
+
+
+@pytest.mark.parametrize(
+    ("latency", "pipeline", "cycles", "first_acting_tick"),
+    [
+        ("none", True, 20, 6),  # the world waits: the first plan acts after the rider's 0.3 s only
+        ("fixed:120", True, 7, 11),  # map 0.12 s + plan 0.12 s → 0.25 s, + 0.3 s; a cycle every 3 ticks
+        ("fixed:120", False, 4, 11),  # sequential: a cycle every 0.25 s
+    ],
+)
+def test_a_charged_loop_acts_when_the_answers_would_have_arrived(
+    short_scenario: Path, latency: str, pipeline: bool, cycles: int, first_acting_tick: int
+):
+    """With latency charged the world does not wait: the rider follows the previous recommendation until the
+    new one arrives, and the client starts its next cycle only when it is free again."""
+
+    def service(request: StubRequest) -> tuple[int, object]:
+        if request.path == "/riskmap":
+            return 200, {"riskmap_id": "map"}
+        return 200, {"a": 0.5, "delta_dot": 0.0}
+
+    scenario = load_scenario(short_scenario)
+    rng = trial_rng(scenario, 0)
+    bike = _RecordingBike(scenario.trial(0), rng)
+    settings = LoopSettings(max_time_s=1.0, pipeline=pipeline, latency=LatencyMode.parse(latency))
+    with StubService(service) as stub, ClosedLoop(stub.url, settings) as loop:
+        outcome = loop.drive(bike, "full", Rider(tracking_noise=0.0, rng=rng), "charged")
+        maps = [r for r in stub.requests if r.path == "/riskmap"]
+        plans = [r for r in stub.requests if r.path == "/plan"]
+    assert len(maps) == len(plans) == cycles
+    assert bike.applied.index(0.5) == first_acting_tick and set(bike.applied[:first_acting_tick]) == {0.0}
+    if latency != "none":
+        assert outcome.latency.action_ms == pytest.approx([250.0] * cycles)
+        ages = outcome.latency.map_age_ms
+        # The first map is held from the tick after it came back (0.15 s); the next replaces it 0.15 s later
+        # pipelined, 0.25 s later sequential.
+        assert ages[:3] == pytest.approx([150.0, 200.0, 250.0]) and len(ages) == 17
+        assert max(ages) == pytest.approx(250.0 if pipeline else 350.0)
