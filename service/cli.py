@@ -5,9 +5,11 @@ and ``bench overload``."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
+import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -160,6 +162,14 @@ def _parser() -> argparse.ArgumentParser:
     evaluation.add_argument(
         "--count", type=_positive_int, default=200, help="--benchmark: the first N held-out scenarios (default: 200)"
     )
+    evaluation.add_argument(
+        "--reasoner-latency",
+        type=float,
+        metavar="S",
+        help="run the services started for the eval with the openai reasoner pointed at the stub VLM "
+        "(service/bench/vlm_stub.py) answering the embedded rules' hazards after S seconds: the same reasoning, "
+        "slow",
+    )
     evaluation.add_argument("--out", default="eval-output", help="folder for results.json and the figures")
     evaluation.add_argument("--json", action="store_true", help="print one JSON object")
     credentials.add_arguments(evaluation)
@@ -190,6 +200,16 @@ def _parser() -> argparse.ArgumentParser:
     carla.add_argument("--out", help="also write results.json and the trajectory figure to this folder")
     carla.add_argument("--json", action="store_true", help="print one JSON object")
     credentials.add_arguments(carla)
+    stub = commands.add_parser("vlm-stub", help="a stand-in OpenAI-compatible VLM server (service/bench/vlm_stub.py)")
+    stub.add_argument("--host", default="127.0.0.1")
+    stub.add_argument("--port", type=int, default=8001)
+    stub.add_argument("--delay", type=float, default=0.0, help="seconds before each answer (default: 0)")
+    stub.add_argument(
+        "--mode",
+        choices=["good", "fail", "garbage"],
+        default="good",
+        help="good: the embedded rules' hazards as a VLM's JSON; fail: 503; garbage: content that is not JSON",
+    )
     loadtest_arguments(commands.add_parser("loadtest", help="open-loop load against a running service"))
     spec = commands.add_parser("openapi", help="write the service's OpenAPI document")
     spec.add_argument("--out", default="openapi/openapi.json", help="path, or - for stdout")
@@ -267,56 +287,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         paths = write_scenarios(generate_scenarios(args.count, args.seed), Path(args.out))
         print(f"wrote {len(paths)} scenarios to {args.out}")
         return 0
-    if args.command == "eval" and args.benchmark:
-        from pathlib import Path
+    if args.command == "vlm-stub":
+        from service.bench.vlm_stub import Behaviour, running_stub
 
-        from clients.sim.benchmark import benchmark_table, run_benchmark
-
-        report = run_benchmark(
-            args.count,
-            trials=args.trials or 1,
-            urls=args.url,
-            settings=_loop_settings(args, _keys(args)),
-            progress=not args.json,
-            jobs=args.jobs,
-            replicas=_replicas(args),
-        )
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / f"benchmark-{args.depth}.json").write_text(json.dumps(report, indent=2))
-        print(json.dumps(report) if args.json else benchmark_table(report))
+        with running_stub(Behaviour(args.mode, args.delay), args.host, args.port) as running:
+            print(f"stub VLM at {running.url} (model stub-vlm-7b), {args.mode} after {args.delay:g} s; Ctrl-C stops it")
+            with contextlib.suppress(KeyboardInterrupt):
+                threading.Event().wait()
         return 0
     if args.command == "eval":
-        from pathlib import Path
-
-        from clients.sim.evaluate import PAPER_SCENARIOS, evaluate_and_write, table
-
-        report, written = evaluate_and_write(
-            Path(args.out),
-            scenarios=args.scenarios or PAPER_SCENARIOS,
-            trials=args.trials,
-            urls=args.url,
-            settings=_loop_settings(args, _keys(args)),
-            progress=not args.json,
-            jobs=args.jobs,
-            replicas=_replicas(args),
-        )
-        if args.json:
-            print(
-                json.dumps(
-                    {
-                        "entries": [
-                            {k: v for k, v in e.items() if k not in ("paths", "trials_detail")}
-                            for e in report["entries"]
-                        ],
-                        "written": [str(p) for p in written],
-                    }
-                )
-            )
-        else:
-            print(table(report))
-            print("wrote " + ", ".join(str(p) for p in written))
-        return 0
+        return _eval_with_slow_reasoner(args) if args.reasoner_latency is not None else _evaluate(args)
     if args.command == "perception":
         from clients.sim.perception import perception_command
 
@@ -385,3 +365,68 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def _eval_with_slow_reasoner(args: argparse.Namespace) -> int:
+    """``aras eval`` with the services it starts asking the stub VLM, which answers after --reasoner-latency."""
+    from service.bench.vlm_stub import Behaviour, openai_env, running_stub
+
+    if args.url:
+        raise SystemExit("aras: --reasoner-latency configures the services the eval starts; not with --url")
+    if not args.reasoner_latency >= 0:
+        raise SystemExit("aras: --reasoner-latency must be >= 0 seconds")
+    with running_stub(Behaviour("good", args.reasoner_latency)) as stub:
+        # The replicas are processes started from this environment (service.server.serving_replicas).
+        os.environ.update(openai_env(stub, timeout_s=args.reasoner_latency + 10.0))
+        return _evaluate(args)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    """``aras eval``: the held-out benchmark, or the paper's Table I."""
+    from pathlib import Path
+
+    if args.benchmark:
+        from clients.sim.benchmark import benchmark_table, run_benchmark
+
+        report = run_benchmark(
+            args.count,
+            trials=args.trials or 1,
+            urls=args.url,
+            settings=_loop_settings(args, _keys(args)),
+            progress=not args.json,
+            jobs=args.jobs,
+            replicas=_replicas(args),
+        )
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"benchmark-{args.depth}.json").write_text(json.dumps(report, indent=2))
+        print(json.dumps(report) if args.json else benchmark_table(report))
+        return 0
+    from clients.sim.evaluate import PAPER_SCENARIOS, evaluate_and_write, table
+
+    report, written = evaluate_and_write(
+        Path(args.out),
+        scenarios=args.scenarios or PAPER_SCENARIOS,
+        trials=args.trials,
+        urls=args.url,
+        settings=_loop_settings(args, _keys(args)),
+        progress=not args.json,
+        jobs=args.jobs,
+        replicas=_replicas(args),
+    )
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "entries": [
+                        {k: v for k, v in e.items() if k not in ("paths", "trials_detail")}
+                        for e in report["entries"]
+                    ],
+                    "written": [str(p) for p in written],
+                }
+            )
+        )
+    else:
+        print(table(report))
+        print("wrote " + ", ".join(str(p) for p in written))
+    return 0

@@ -18,10 +18,10 @@ import redis
 from fastapi import FastAPI
 
 from service.app import create_app
+from service.bench.vlm_stub import Stub, stub_app
 from service.server import free_port, serving_in_thread
 from service.settings import Settings
 from service.synthetic import Pothole, RoadScene, road_frame, road_scene
-from tests.service.vlm_stub import Stub, stub_app
 
 POTHOLE = Pothole(x=12.0, y=0.0, semi_x=1.0, semi_y=0.7, depth=0.08)
 API_KEY = "test-api-key-" + uuid.uuid4().hex

@@ -18,8 +18,8 @@ from referencing.jsonschema import DRAFT202012
 
 from service.backends.base import Reasoning, RemoteReasoner
 from service.backends.openai_reasoner import ANSWER_SCHEMA, OpenAIReasoner, build_request, encode_frame
+from service.bench.vlm_stub import MODEL, Reply, Stub, answer, error
 from service.server import free_port
-from tests.service.vlm_stub import MODEL, Reply, Stub, answer, error
 
 MAX_SIDE = 768
 FRAME = np.random.default_rng(0).integers(0, 256, (720, 1280, 3), dtype=np.uint8)

@@ -21,9 +21,9 @@ import pytest
 from fastapi import FastAPI, Request, Response
 
 from service.bench.served import metric_sample
+from service.bench.vlm_stub import MODEL, Stub, answer, stub_app
 from service.server import free_port, serving_in_thread
 from tests.service.conftest import RedisServer, Sample, running_redis
-from tests.service.vlm_stub import MODEL, Stub, answer, stub_app
 
 POTHOLE = answer({"hazards": [{"label": "pothole", "reasoning": "in my lane", "risk": 0.9}], "summary": "a pothole"})
 GATE_TIMEOUT_S = 30.0

@@ -5,10 +5,10 @@ from __future__ import annotations
 import httpx
 
 from service.app import create_app
+from service.bench.vlm_stub import MODEL, Stub, answer, error
 from service.server import serving_in_thread
 from service.settings import Settings
 from tests.service.conftest import Sample
-from tests.service.vlm_stub import MODEL, Stub, answer, error
 
 
 def _post(client: httpx.Client, path: str, sample: Sample, **fields: str) -> httpx.Response:

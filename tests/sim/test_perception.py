@@ -26,10 +26,10 @@ from clients.sim.perception import (
 from clients.sim.scenario import Scenario, load_scenario
 from clients.sim.triptych import triptych
 from service.backends.base import MetricDepth, ReasonedHazard, Reasoning, Segment
+from service.bench.vlm_stub import MODEL, Stub, answer, stub_app
 from service.cli import main
 from service.server import serving_in_thread
 from service.settings import Settings
-from tests.service.vlm_stub import MODEL, Stub, answer, stub_app
 
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
 
