@@ -18,10 +18,12 @@ from service.cache.fallback import FallbackStore
 from service.cache.riskmaps import RiskMapStore
 from service.cache.scene_cache import CacheSettings, SceneCache
 from service.cache.stores import MemoryStore, RedisStore, Store
+from service.core.context import Fading
 from service.engine import DeviceEngine, build_local_reasoner, build_remote_reasoner, segmenter_name
 from service.observability import Metrics, new_metrics
 from service.pool import PoolSettings, WorkerPool
 from service.serving.context import Services
+from service.serving.reasoning import AsyncReasoning
 from service.settings import Settings
 
 DESCRIPTION = """Rider assistance from a motorcycle's front camera: hazards with contextual risk (/reason), a
@@ -76,6 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             lean_bucket_rad=settings.lean_bucket_rad,
             lock_ttl_s=settings.request_timeout_s,  # no computation outlives the request that started it
         )
+        fading = Fading(settings.reason_fresh_s, settings.reason_half_life_s, settings.reason_max_age_s)
+        reasoning = AsyncReasoning(settings.reason_wait_ms / 1e3, settings.reason_retry_s, fading)
         app.state.services = Services(
             settings=settings,
             metrics=metrics,
@@ -87,10 +91,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             prompt_version=reasoner.prompt_version,
             segmenter_name=segmenter_name(settings),
             remote_reasoner=remote,
+            reasoning=reasoning,
         )
         try:
             yield
         finally:
+            await reasoning.close()
             await pool.stop()
             await store.close()
             if remote is not None:

@@ -31,6 +31,12 @@ class Metrics:
     worker_restarts: Counter
     """labels: worker"""
     workers_alive: Gauge
+    reason_wait_seconds: Histogram
+    """How long a /riskmap waited for the reasoner (at most ARAS_REASON_WAIT_MS): what it cost a control step"""
+    reason_background: Counter
+    """labels: outcome (started | answered | degraded | failed | refused): background reasoner calls of /riskmap"""
+    reason_age_seconds: Histogram
+    """labels: source (reasoner | stream): the age of the reasoning each risk map used"""
 
 
 def new_metrics() -> Metrics:
@@ -65,6 +71,22 @@ def new_metrics() -> Metrics:
         ),
         worker_restarts=Counter("aras_worker_restarts", "Workers restarted after dying", ["worker"], registry=registry),
         workers_alive=Gauge("aras_workers_alive", "Workers alive and loaded", registry=registry),
+        reason_wait_seconds=Histogram(
+            "aras_reason_wait_seconds",
+            "Time /riskmap waited for the reasoner",
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        ),
+        reason_background=Counter(
+            "aras_reason_background", "Background reasoner calls started by /riskmap", ["outcome"], registry=registry
+        ),
+        reason_age_seconds=Histogram(
+            "aras_reason_age_seconds",
+            "Age of the reasoning a risk map used",
+            ["source"],
+            buckets=(0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 60.0),
+            registry=registry,
+        ),
     )
 
 

@@ -41,6 +41,17 @@ class Settings(BaseSettings):
     speed_bucket_mps: float = Field(2.0, gt=0.0)
     lean_bucket_rad: float = Field(0.1, gt=0.0)
     riskmap_ttl_s: float = Field(600.0, gt=0.0)
+    reason_wait_ms: float = Field(30.0, ge=0.0, le=10_000.0)
+    """The longest /riskmap waits for the reasoner on a scene it has no answer for; the call goes on in the
+    background and later maps use it. Small: a control step must not wait for a VLM."""
+    reason_fresh_s: float = Field(2.0, ge=0.0)
+    """An answer this young counts fully (service/core/context.py): it describes the road the bike is on."""
+    reason_half_life_s: float = Field(10.0, gt=0.0)
+    """Past its fresh age, an answer's contextual term halves every this many seconds."""
+    reason_max_age_s: float = Field(30.0, gt=0.0)
+    """Past this age an answer's contextual term counts nothing."""
+    reason_retry_s: float = Field(5.0, gt=0.0)
+    """After a failed or degraded background call, how long /riskmap leaves that scene's reasoner alone."""
     redis_url: SecretStr | None = None
     """When set, the scene cache and risk maps live in Redis, shared by every replica. Secret: it may hold the
     password (``redis://:PASSWORD@host:6379/0``, ``rediss://`` for TLS)."""

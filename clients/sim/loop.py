@@ -13,6 +13,7 @@ import base64
 import dataclasses
 import json
 import math
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -192,9 +193,12 @@ def _number(value: float) -> str:
     return repr(float(value))
 
 
-def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str, with_png: bool = False) -> dict[str, str]:
+def riskmap_fields(
+    frame: Frame, state: BikeState, mode: str, scene_id: str, with_png: bool = False, stream: str | None = None
+) -> dict[str, str]:
     """The /riskmap form fields for a frame taken in ``state``; the map is used by its id only, so the answer
-    carries no PNG of it unless ``with_png`` (for a look at what it shows)."""
+    carries no PNG of it unless ``with_png`` (for a look at what it shows). ``stream`` names the bike's camera
+    stream (a trial), whose latest reasoning stands in while a new scene's is pending."""
     k = frame.intrinsics
     return {
         "speed": _number(max(state.v, 0.0)),
@@ -203,7 +207,13 @@ def riskmap_fields(frame: Frame, state: BikeState, mode: str, scene_id: str, wit
         "mode": mode,
         "png": "true" if with_png else "false",
         **{name: _number(getattr(k, name)) for name in ("fx", "fy", "cx", "cy")},
+        **({} if stream is None else {"stream_id": stream_id(stream)}),
     }
+
+
+def stream_id(name: str) -> str:
+    """``name`` as a /riskmap ``stream_id``: at most 64 of ``[A-Za-z0-9._:-]``, its end kept (the trial index)."""
+    return re.sub(r"[^A-Za-z0-9._:-]", "_", name)[-64:]
 
 
 Observation = tuple[BikeState, CameraPose, Frame | None, Uploads | None]
@@ -341,10 +351,10 @@ class ClosedLoop:
         hazards: Sequence[Hazard],
         with_png: bool,
     ) -> Pending:
-        """The frame's /riskmap: its scene is the trial's ``scene_s``-long stretch at ``t``."""
+        """The frame's /riskmap: its scene is the trial's ``scene_s``-long stretch at ``t``, its stream the trial."""
         mode = "no-vlm" if method == "no-vlm" else "full"
         scene_id = f"{scene_prefix}-{int(t // self.settings.scene_s)}"
-        fields = riskmap_fields(frame, state, mode, scene_id, with_png)
+        fields = riskmap_fields(frame, state, mode, scene_id, with_png, stream=scene_prefix)
         if method == "oracle":  # the one place a method is given ground truth, and why it is only a bound
             extra_fields, extra_files = oracle_request(frame, hazards)
             fields, uploads = fields | extra_fields, uploads | extra_files

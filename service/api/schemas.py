@@ -100,12 +100,20 @@ class HazardFactors(ResponseModel):
 
 
 class ReasonUsed(ResponseModel):
-    source: Literal["reasoner", "request", "none"]
-    """``reasoner``: asked (or cached); ``request``: the hazards field; ``none``: mode no-vlm, no reasoning."""
+    source: Literal["reasoner", "stream", "vocabulary", "request", "none"]
+    """``reasoner``: this scene's answer (cached, or back within ARAS_REASON_WAIT_MS); ``stream``: the stream's
+    latest answer, while this scene's is pending; ``vocabulary``: no answer yet (or the reasoner failed), the known
+    hazards without a contextual term; ``request``: the hazards field; ``none``: mode no-vlm, no reasoning."""
     model: str | None
     scene_key: str | None
     cached: bool
     degraded: bool
+    age_ms: float | None = Field(description="How old the answer used is, from when the reasoner gave it.")
+    pending: bool = Field(description="A reasoner call for this scene is in flight; this map did not wait for it.")
+    weight: float = Field(
+        description="The share of the contextual term the map used: 1 up to ARAS_REASON_FRESH_S of age, then halving "
+        "every ARAS_REASON_HALF_LIFE_S, 0 past ARAS_REASON_MAX_AGE_S, without an answer or in mode no-vlm."
+    )
     hazards: list[Hazard]
     unlocalized: list[str]
     """Labels the segmenter found no region for: they are not on the map."""

@@ -37,6 +37,6 @@ def bucket(value: float, width: float) -> int:
     return math.floor(value / width)
 
 
-def scene_key(model: str, prompt_version: str, scene: str, speed_bucket: int, lean_bucket: int) -> str:
+def scene_key(model: str, prompt_version: str, scene: str, speed_bucket: int | str, lean_bucket: int | str) -> str:
     """The cache key of one reasoner answer: it changes with the model, the prompt, the scene and the ride state."""
     return f"{model}|{prompt_version}|{scene}|v{speed_bucket}|l{lean_bucket}"

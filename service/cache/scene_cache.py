@@ -42,21 +42,26 @@ class SceneCache:
         self._hits, self._misses = cache_counters(metrics, "scene")
         self._in_flight: dict[str, asyncio.Task[bytes]] = {}
 
+    @property
+    def ttl_s(self) -> float:
+        return self._settings.ttl_s
+
     async def key_for(
         self,
         model: str,
         prompt_version: str,
-        speed: float,
-        lean: float,
+        speed: float | None,
+        lean: float | None,
         scene_id: str | None,
         frame_hash: int | None,
     ) -> str:
         """The cache key for one request. A client's scene_id names the scene outright; otherwise the frame hash
         is snapped to the closest recent hash within hamming_k at the same model, prompt and ride state (or
         recorded as a new scene). Two near-duplicate first frames racing here may record two scenes; that costs
-        one extra computation, never a wrong answer."""
-        speed_bucket = bucket(speed, self._settings.speed_bucket_mps)
-        lean_bucket = bucket(lean, self._settings.lean_bucket_rad)
+        one extra computation, never a wrong answer. Speed and lean None: one key for the scene in any state
+        (the risk map's, which carries an answer to the current state itself: service/core/context.py)."""
+        speed_bucket: int | str = "*" if speed is None else bucket(speed, self._settings.speed_bucket_mps)
+        lean_bucket: int | str = "*" if lean is None else bucket(lean, self._settings.lean_bucket_rad)
         if scene_id is not None and frame_hash is None:
             scene = "id:" + scene_id
         elif frame_hash is not None and scene_id is None:

@@ -80,6 +80,13 @@ class FusionWeights:
         """The paper's "w/o VLM" ablation: the contextual term switched off."""
         return replace(self, alpha_vlm=0.0)
 
+    def with_context(self, weight: float) -> FusionWeights:
+        """The contextual term at ``weight`` in [0, 1] of its own (a reasoner's answer fading with age; 0 is the
+        w/o-VLM ablation, 1 these weights)."""
+        if not 0.0 <= weight <= 1.0:
+            raise InputError("fusion.context_weight", "must be in [0, 1]")
+        return replace(self, alpha_vlm=self.alpha_vlm * weight)
+
 
 @dataclass(frozen=True)
 class Hazard:

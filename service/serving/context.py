@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from service.backends.base import RemoteReasoner
 from service.cache.riskmaps import RiskMapStore
@@ -12,6 +13,9 @@ from service.cache.stores import Store
 from service.observability import Metrics
 from service.pool import DeadlineExceeded, WorkerPool
 from service.settings import Settings
+
+if TYPE_CHECKING:
+    from service.serving.reasoning import AsyncReasoning
 
 
 @dataclass(frozen=True)
@@ -27,6 +31,8 @@ class Services:
     segmenter_name: str
     remote_reasoner: RemoteReasoner | None
     """Set when the reasoner is a model server: it is awaited here, not queued on a worker."""
+    reasoning: AsyncReasoning
+    """/riskmap's background reasoner calls (service/serving/reasoning.py)."""
 
 
 class Deadline:

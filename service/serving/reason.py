@@ -23,14 +23,67 @@ class ReasonOutcome:
     cached: bool
 
 
+async def call_reasoner(
+    services: Services, pixels: np.ndarray, speed: float, lean: float, deadline: Deadline
+) -> Reasoning:
+    """One reasoner call: a model server awaited here, the embedded reasoner on a worker."""
+    if services.remote_reasoner is None:
+        return await services.pool.submit("reason", ReasonJob(pixels, speed, lean), deadline.remaining())
+    try:
+        return await asyncio.wait_for(services.remote_reasoner.reason(pixels, speed, lean), deadline.remaining())
+    except TimeoutError:
+        raise DeadlineExceeded("the reasoner did not answer within the request's deadline") from None
+
+
+def encode_reasoning(reasoning: Reasoning) -> dict[str, object]:
+    return asdict(reasoning)
+
+
+def decode_reasoning(raw: dict[str, object]) -> Reasoning:
+    fields = dict(raw)
+    fields["hazards"] = [ReasonedHazard(**hazard) for hazard in raw["hazards"]]  # type: ignore[union-attr]
+    return Reasoning(**fields)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Recalled:
+    """A reasoner's answer as kept: when it was given (wall-clock seconds, comparable across replicas) and in
+    which ride state."""
+
+    reasoning: Reasoning
+    answered_at: float
+    speed: float
+    lean: float
+
+    def encode(self) -> bytes:
+        return json.dumps(
+            {
+                "reasoning": encode_reasoning(self.reasoning),
+                "answered_at": self.answered_at,
+                "speed": self.speed,
+                "lean": self.lean,
+            }
+        ).encode()
+
+    @classmethod
+    def decode(cls, data: bytes) -> Recalled:
+        raw = json.loads(data)
+        return cls(decode_reasoning(raw["reasoning"]), raw["answered_at"], raw["speed"], raw["lean"])
+
+
+async def any_state_key(services: Services, scene_id: str | None, frame_hash: int | None) -> str:
+    """The key of a scene's answer in any ride state, as /riskmap keeps it (service/serving/reasoning.py)."""
+    return await services.scenes.key_for(
+        services.reasoner_model, services.prompt_version, None, None, scene_id, frame_hash
+    )
+
+
 def _encode(reasoning: Reasoning) -> bytes:
-    return json.dumps(asdict(reasoning)).encode()
+    return json.dumps(encode_reasoning(reasoning)).encode()
 
 
 def _decode(data: bytes) -> Reasoning:
-    raw = json.loads(data)
-    raw["hazards"] = [ReasonedHazard(**hazard) for hazard in raw["hazards"]]
-    return Reasoning(**raw)
+    return decode_reasoning(json.loads(data))
 
 
 async def reason(
@@ -54,16 +107,12 @@ async def reason(
 
     async def ask() -> bytes:
         pixels = frame if frame is not None else decode_image(image, "image", max_pixels)
-        if services.remote_reasoner is not None:
-            try:
-                remote = services.remote_reasoner.reason(pixels, speed, lean)
-                answer = await asyncio.wait_for(remote, deadline.remaining())
-            except TimeoutError:
-                raise DeadlineExceeded("the reasoner did not answer within the request's deadline") from None
-        else:
-            answer = await services.pool.submit("reason", ReasonJob(pixels, speed, lean), deadline.remaining())
-        return _encode(answer)
+        return _encode(await call_reasoner(services, pixels, speed, lean, deadline))
 
     # A degraded answer is served but not cached: the next request tries the reasoner again.
     value, cached = await services.scenes.get_or_compute(key, ask, store_if=lambda data: not _decode(data).degraded)
-    return ReasonOutcome(_decode(value), key, cached)
+    reasoning = _decode(value)
+    if not (cached or reasoning.degraded):  # risk maps of this scene use it too, in whatever state they are made
+        recalled = Recalled(reasoning, services.reasoning.clock(), speed, lean).encode()
+        await services.store.set(await any_state_key(services, scene_id, frame_hash), recalled, services.scenes.ttl_s)
+    return ReasonOutcome(reasoning, key, cached)

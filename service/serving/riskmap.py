@@ -14,7 +14,6 @@ from service.core.camera import Intrinsics
 from service.core.fusion import FusionWeights
 from service.engine import LabelledRisk, RiskmapJob, RiskmapOutcome
 from service.serving.context import Deadline, Services
-from service.serving.reason import reason
 
 Mode = Literal["full", "no-vlm"]
 
@@ -26,12 +25,16 @@ without the contextual term. The reasoner adds labels and context; it never take
 
 @dataclass(frozen=True)
 class ReasonSummary:
-    source: Literal["reasoner", "request", "none"]
+    source: Literal["reasoner", "stream", "vocabulary", "request", "none"]
     model: str | None
     scene_key: str | None
     cached: bool
     degraded: bool
     hazards: list[ReasonedHazard]
+    weight: float = 1.0
+    """The share of the contextual term the map gave these hazards' risk (service/core/context.py)."""
+    age_ms: float | None = None
+    pending: bool = False
 
 
 @dataclass(frozen=True)
@@ -57,42 +60,50 @@ class RiskmapInput:
     mode: Mode
     segments: Sequence[Segment] | None = None
     """The client's own masks, one per given hazard in its order: the segmenter is skipped."""
+    stream_id: str | None = None
+    """The client's stream (one bike's camera): its latest reasoning stands in while a scene's is pending."""
 
 
 def _vocabulary(why: str) -> list[ReasonedHazard]:
     return [ReasonedHazard(label, 0.0, why) for label in DEFAULT_VOCABULARY]
 
 
-async def _hazards_to_map(services: Services, request: RiskmapInput, deadline: Deadline) -> ReasonSummary:
+async def _hazards_to_map(services: Services, request: RiskmapInput) -> ReasonSummary:
     if request.given is not None:
-        return ReasonSummary("request", None, None, False, False, list(request.given))
+        weight = 0.0 if request.mode == "no-vlm" else 1.0
+        return ReasonSummary("request", None, None, False, False, list(request.given), weight)
     if request.mode == "no-vlm":
-        return ReasonSummary("none", None, None, False, False, _vocabulary("no reasoning (mode no-vlm)"))
-    outcome = await reason(
-        services, request.image, request.frame, request.speed, request.lean, request.scene_id, deadline
+        return ReasonSummary("none", None, None, False, False, _vocabulary("no reasoning (mode no-vlm)"), 0.0)
+    context = await services.reasoning.context(
+        services, request.image, request.frame, request.speed, request.lean, request.scene_id, request.stream_id
     )
-    reasoning = outcome.reasoning
-    # A failed reasoner names nothing; the map carries on as the w/o-VLM ablation does, over the known hazards.
-    hazards = (
-        _vocabulary(f"reasoner degraded: {reasoning.degraded_reason}") if reasoning.degraded else reasoning.hazards
-    )
+    # Without reasoning (none yet, or a failed reasoner) the map carries on as the w/o-VLM ablation does, over
+    # the known hazards.
+    why = "reasoner degraded" if context.degraded else "reasoning pending" if context.pending else "no reasoning"
+    hazards = context.hazards if context.source != "vocabulary" else _vocabulary(why)
     return ReasonSummary(
-        "reasoner", services.reasoner_model, outcome.scene_key, outcome.cached, reasoning.degraded, hazards
+        context.source,
+        services.reasoner_model,
+        context.scene_key,
+        context.cached,
+        context.degraded,
+        hazards,
+        context.weight,
+        context.age_ms,
+        context.pending,
     )
 
 
 async def build_riskmap(services: Services, request: RiskmapInput, deadline: Deadline) -> RiskmapAnswer:
-    summary = await _hazards_to_map(services, request, deadline)
-    # A degraded reasoner carries on without the contextual term, exactly like the w/o-VLM ablation.
-    ablated = request.mode == "no-vlm" or summary.degraded
+    summary = await _hazards_to_map(services, request)
     job = RiskmapJob(
         frame=request.frame,
         hazards=[LabelledRisk(h.label, h.risk) for h in summary.hazards],
-        weights=FusionWeights().without_vlm() if ablated else FusionWeights(),
+        weights=FusionWeights().with_context(summary.weight),
         depth=request.depth,
         intrinsics=request.intrinsics,
         # Hazards given in the request are exactly what the client asked to map; a reasoner's are a floor.
-        also_look_for=DEFAULT_VOCABULARY if summary.source == "reasoner" else (),
+        also_look_for=DEFAULT_VOCABULARY if summary.source in ("reasoner", "stream") else (),
         segments=request.segments,
     )
     outcome: RiskmapOutcome = await services.pool.submit("riskmap", job, deadline.remaining())

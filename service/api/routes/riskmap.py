@@ -44,7 +44,22 @@ from service.serving.riskmap import RiskmapAnswer, RiskmapInput, build_riskmap
 router = APIRouter(tags=["riskmap"])
 
 FIELDS = frozenset(
-    {"image", "speed", "lean", "scene_id", "depth", "fx", "fy", "cx", "cy", "hazards", "mode", "png", "segments"}
+    {
+        "image",
+        "speed",
+        "lean",
+        "scene_id",
+        "stream_id",
+        "depth",
+        "fx",
+        "fy",
+        "cx",
+        "cy",
+        "hazards",
+        "mode",
+        "png",
+        "segments",
+    }
 )
 MAX_HAZARDS = 32
 _HAZARDS = TypeAdapter(list[HazardIn])
@@ -76,6 +91,17 @@ PngField = Annotated[
     Form(
         description="false: the JSON answer's png is null. For a client that uses the map only by its riskmap_id "
         "(as /plan does): the service then does not encode it."
+    ),
+]
+
+StreamId = Annotated[
+    str | None,
+    Form(
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9._:-]+$",
+        description="One camera's stream (a bike): while a new scene's reasoning is pending, the stream's latest "
+        "stands in for it.",
     ),
 ]
 
@@ -189,6 +215,9 @@ def _response(answer: RiskmapAnswer, segmenter: str, with_png: bool, started: fl
             scene_key=summary.scene_key,
             cached=summary.cached,
             degraded=summary.degraded,
+            age_ms=summary.age_ms,
+            pending=summary.pending,
+            weight=summary.weight,
             hazards=Hazard.listed(summary.hazards),
             unlocalized=outcome.unlocalized,
         ),
@@ -221,6 +250,7 @@ async def post_riskmap(
     mode: ModeField = "full",
     png: PngField = True,
     segments: SegmentsFile = None,
+    stream_id: StreamId = None,
 ) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
@@ -248,7 +278,9 @@ async def post_riskmap(
         masks = _segments(
             decode_segments(await segments.read(), "segments", settings.max_image_pixels), parsed, frame.shape
         )
-    request_input = RiskmapInput(data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode, masks)
+    request_input = RiskmapInput(
+        data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode, masks, stream_id
+    )
     answer = await build_riskmap(services, request_input, deadline)
     if "image/png" in request.headers.get("accept", ""):
         raw = encode_png16(answer.outcome.cost, answer.outcome.max_cost)

@@ -1,0 +1,185 @@
+"""The reasoning a risk map uses, without ever making the map wait for the reasoner (issue 27).
+
+A VLM takes seconds; a risk map is made every 50 ms. So /riskmap waits for the reasoner at most
+``ARAS_REASON_WAIT_MS``. On a miss it starts one background call (single flight in this process and, through the
+store's lock, across replicas) and maps meanwhile with the freshest answer it has: this scene's, else the stream's
+latest (``stream_id``), else the known vocabulary without a contextual term. Answers are kept per scene in any ride
+state, with the state they were given in and when: the risk is carried to the current state and fades with age
+(service/core/context.py). A degraded answer is not kept; the scene is not asked again for
+``ARAS_REASON_RETRY_S``, so a reasoner that is down is not called once a frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from service.backends.base import ReasonedHazard
+from service.cache.keys import perceptual_hash
+from service.core.context import Fading, in_state
+from service.serving.context import Deadline, Services
+from service.serving.reason import Recalled, any_state_key, call_reasoner
+
+logger = logging.getLogger(__name__)
+
+Source = Literal["reasoner", "stream", "vocabulary"]
+MAX_BACKGROUND = 32
+"""Background calls in flight in one replica; past it a miss starts none (and says so): a burst of new scenes
+must not queue unbounded work behind a slow model."""
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a risk map gets from the reasoning: hazards with their risk in the current state, the weight of the
+    contextual term, and where they came from."""
+
+    source: Source
+    hazards: list[ReasonedHazard]
+    """Risks already carried to the current state; the weight is applied by the fusion, not here."""
+    weight: float
+    age_ms: float | None
+    pending: bool
+    """A background call for this scene is in flight (this map did not wait for it)."""
+    degraded: bool
+    cached: bool
+    scene_key: str
+
+
+class AsyncReasoning:
+    """The background reasoner calls of one replica, and how their answers are found again."""
+
+    def __init__(
+        self,
+        wait_s: float,
+        retry_s: float,
+        fading: Fading,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.wait_s = wait_s
+        self.retry_s = retry_s
+        self.fading = fading
+        self.clock = clock
+        self._tasks: dict[str, asyncio.Task[Recalled | None]] = {}
+
+    async def context(
+        self,
+        services: Services,
+        image: bytes,
+        frame: np.ndarray,
+        speed: float,
+        lean: float,
+        scene_id: str | None,
+        stream_id: str | None,
+    ) -> Context:
+        key = await any_state_key(services, scene_id, None if scene_id is not None else perceptual_hash(frame))
+        context = await self._find(services, key, frame, speed, lean, stream_id)
+        if context.age_ms is not None:
+            services.metrics.reason_age_seconds.labels(source=context.source).observe(context.age_ms / 1e3)
+        return context
+
+    async def _find(
+        self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
+    ) -> Context:
+        kept = await services.store.get(key)
+        if kept is not None:
+            return self._recalled("reasoner", Recalled.decode(kept), speed, lean, key, cached=True, pending=False)
+        failed = await services.store.get("reason-failed:" + key) is not None
+        task = None if failed else self._start(services, key, frame, speed, lean, stream_id)
+        started = time.perf_counter()
+        answer = None
+        if task is not None:
+            # Shielded: the wait ending (or this request being cancelled) must not cancel the call.
+            done, _ = await asyncio.wait([asyncio.shield(task)], timeout=self.wait_s)
+            answer = task.result() if done and not task.cancelled() else None
+        services.metrics.reason_wait_seconds.observe(time.perf_counter() - started)
+        if answer is not None:
+            return self._recalled("reasoner", answer, speed, lean, key, cached=False, pending=False)
+        pending = task is not None and not task.done()
+        degraded = failed or (task is not None and task.done())
+        latest = None if stream_id is None else await services.store.get("reason-stream:" + stream_id)
+        if latest is not None:
+            recalled = Recalled.decode(latest)
+            return self._recalled("stream", recalled, speed, lean, key, cached=True, pending=pending, degraded=degraded)
+        return Context("vocabulary", [], 0.0, None, pending, degraded, False, key)
+
+    def _recalled(
+        self,
+        source: Source,
+        recalled: Recalled,
+        speed: float,
+        lean: float,
+        key: str,
+        cached: bool,
+        pending: bool,
+        degraded: bool = False,
+    ) -> Context:
+        age_s = self.clock() - recalled.answered_at
+        asked = (recalled.speed, recalled.lean)
+        hazards = [
+            ReasonedHazard(h.label, in_state(h.label, h.risk, asked, (speed, lean)), h.reasoning)
+            for h in recalled.reasoning.hazards
+        ]
+        return Context(
+            source, hazards, self.fading.weight(age_s), max(age_s, 0.0) * 1e3, pending, degraded, cached, key
+        )
+
+    def _start(
+        self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
+    ) -> asyncio.Task[Recalled | None] | None:
+        """The background call for ``key``: the one in flight, a new one, or None when too many are."""
+        task = self._tasks.get(key)
+        if task is not None:
+            return task
+        if len(self._tasks) >= MAX_BACKGROUND:
+            services.metrics.reason_background.labels(outcome="refused").inc()
+            return None
+        services.metrics.reason_background.labels(outcome="started").inc()
+        task = asyncio.create_task(self._background(services, key, frame, speed, lean, stream_id))
+        self._tasks[key] = task
+        task.add_done_callback(lambda _: self._tasks.pop(key, None))
+        return task
+
+    async def _background(
+        self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
+    ) -> Recalled | None:
+        """Ask the reasoner (once across replicas), keep a good answer for the scene and the stream; None when it
+        failed or degraded, after which the scene is left alone for retry_s."""
+        metrics = services.metrics.reason_background
+        deadline = Deadline(services.settings.request_timeout_s)
+
+        async def ask() -> bytes:
+            reasoning = await call_reasoner(services, frame, speed, lean, deadline)
+            return Recalled(reasoning, self.clock(), speed, lean).encode()
+
+        try:
+            value, _ = await services.scenes.get_or_compute(
+                key, ask, store_if=lambda data: not Recalled.decode(data).reasoning.degraded
+            )
+            recalled = Recalled.decode(value)
+            if recalled.reasoning.degraded:
+                metrics.labels(outcome="degraded").inc()
+                await services.store.set("reason-failed:" + key, b"1", self.retry_s)
+                return None
+            if stream_id is not None:
+                await services.store.set("reason-stream:" + stream_id, value, self.fading.max_age_s)
+        except Exception:  # the request that started the call is gone: nobody else would log it
+            logger.exception("background reasoner call failed for %s", key)
+            metrics.labels(outcome="failed").inc()
+            with contextlib.suppress(Exception):  # the store may be what failed
+                await services.store.set("reason-failed:" + key, b"1", self.retry_s)
+            return None
+        metrics.labels(outcome="answered").inc()
+        return recalled
+
+    async def close(self) -> None:
+        """Cancel the calls still in flight (the service is stopping)."""
+        for task in list(self._tasks.values()):
+            task.cancel()
+        await asyncio.gather(*self._tasks.values(), return_exceptions=True)
