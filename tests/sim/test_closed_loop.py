@@ -53,7 +53,9 @@ def short_scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.parametrize("method", ["dwa", "full"])
 def test_a_short_closed_loop_reaches_its_goal(short_scenario: Path, method: str):
-    report = run_sim(short_scenario, method, trials=1, settings=LoopSettings(max_time_s=8.0))
+    # A fixed 50 ms a request: the result must not depend on how busy the machine is (measured is the default).
+    settings = LoopSettings(max_time_s=8.0, latency=LatencyMode.parse("fixed:50"))
+    report = run_sim(short_scenario, method, trials=1, settings=settings)
     assert report["trials"] == 1 and report["method"] == method
     assert report["goal_rate"] == 1.0
     (trial,) = report["trials_detail"]
@@ -342,7 +344,12 @@ def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
     with service_urls([], replicas=2) as bases:
         assert len(set(bases)) == 2
         outcomes = drive_trials(
-            bases, load_scenario(short_scenario), "full", 4, jobs=2, settings=LoopSettings(max_time_s=8.0)
+            bases,
+            load_scenario(short_scenario),
+            "full",
+            4,
+            jobs=2,
+            settings=LoopSettings(max_time_s=8.0, latency=LatencyMode.parse("fixed:20")),
         )
         plans = []
         for base in bases:
