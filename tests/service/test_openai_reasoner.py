@@ -18,8 +18,8 @@ from referencing.jsonschema import DRAFT202012
 
 from service.backends.base import Reasoning, RemoteReasoner
 from service.backends.openai_reasoner import ANSWER_SCHEMA, OpenAIReasoner, build_request, encode_frame
+from service.bench.vlm_stub import MODEL, Reply, Stub, answer, error
 from service.server import free_port
-from tests.service.vlm_stub import MODEL, Reply, Stub, answer, error
 
 MAX_SIDE = 768
 FRAME = np.random.default_rng(0).integers(0, 256, (720, 1280, 3), dtype=np.uint8)
@@ -230,7 +230,7 @@ def test_a_retry_after_past_the_deadline_is_not_waited_for(stub: Stub) -> None:
 
 def test_slower_than_the_timeout_is_degraded(stub: Stub) -> None:
     held = threading.Event()
-    stub.script = [Reply(content=json.dumps(GOOD), held=held)]
+    stub.script = [answer(GOOD, gate=held)]
     try:
         result = ask(reasoner(stub.url, timeout_s=0.2))  # the stub answers only after this returns
     finally:
