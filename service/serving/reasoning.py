@@ -16,40 +16,20 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
 from service.backends.base import ReasonedHazard
 from service.cache.keys import perceptual_hash
 from service.core.context import Fading, in_state
-from service.serving.context import Deadline, Services
+from service.serving.context import Deadline, ReasonContext, Services, Source
 from service.serving.reason import Recalled, any_state_key, call_reasoner
 
 logger = logging.getLogger(__name__)
 
-Source = Literal["reasoner", "stream", "vocabulary"]
 MAX_BACKGROUND = 32
 """Background calls in flight in one replica; past it a miss starts none (and says so): a burst of new scenes
 must not queue unbounded work behind a slow model."""
-
-
-@dataclass(frozen=True)
-class Context:
-    """What a risk map gets from the reasoning: hazards with their risk in the current state, the weight of the
-    contextual term, and where they came from."""
-
-    source: Source
-    hazards: list[ReasonedHazard]
-    """Risks already carried to the current state; the weight is applied by the fusion, not here."""
-    weight: float
-    age_ms: float | None
-    pending: bool
-    """A background call for this scene is in flight (this map did not wait for it)."""
-    degraded: bool
-    cached: bool
-    scene_key: str
 
 
 class AsyncReasoning:
@@ -77,7 +57,7 @@ class AsyncReasoning:
         lean: float,
         scene_id: str | None,
         stream_id: str | None,
-    ) -> Context:
+    ) -> ReasonContext:
         key = await any_state_key(services, scene_id, None if scene_id is not None else perceptual_hash(frame))
         context = await self._find(services, key, frame, speed, lean, stream_id)
         if context.age_ms is not None:
@@ -86,7 +66,7 @@ class AsyncReasoning:
 
     async def _find(
         self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
-    ) -> Context:
+    ) -> ReasonContext:
         kept = await services.store.get(key)
         if kept is not None:
             return self._recalled("reasoner", Recalled.decode(kept), speed, lean, key, cached=True, pending=False)
@@ -107,7 +87,7 @@ class AsyncReasoning:
         if latest is not None:
             recalled = Recalled.decode(latest)
             return self._recalled("stream", recalled, speed, lean, key, cached=True, pending=pending, degraded=degraded)
-        return Context("vocabulary", [], 0.0, None, pending, degraded, False, key)
+        return ReasonContext("vocabulary", [], 0.0, None, pending, degraded, False, key)
 
     def _recalled(
         self,
@@ -119,14 +99,14 @@ class AsyncReasoning:
         cached: bool,
         pending: bool,
         degraded: bool = False,
-    ) -> Context:
+    ) -> ReasonContext:
         age_s = self.clock() - recalled.answered_at
         asked = (recalled.speed, recalled.lean)
         hazards = [
             ReasonedHazard(h.label, in_state(h.label, h.risk, asked, (speed, lean)), h.reasoning)
             for h in recalled.reasoning.hazards
         ]
-        return Context(
+        return ReasonContext(
             source, hazards, self.fading.weight(age_s), max(age_s, 0.0) * 1e3, pending, degraded, cached, key
         )
 
