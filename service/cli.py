@@ -264,6 +264,11 @@ def _parser() -> argparse.ArgumentParser:
         default="good",
         help="good: the embedded rules' hazards as a VLM's JSON; fail: 503; garbage: content that is not JSON",
     )
+    train = commands.add_parser("train", help="train a model")
+    train_targets = train.add_subparsers(dest="target", required=True)
+    from clients.train.command import add_arguments as train_arguments
+
+    train_arguments(train_targets.add_parser("segmenter", help="the learned segmenter, on simulated frames"))
     loadtest_arguments(commands.add_parser("loadtest", help="open-loop load against a running service"))
     spec = commands.add_parser("openapi", help="write the service's OpenAPI document")
     spec.add_argument("--out", default="openapi/openapi.json", help="path, or - for stdout")
@@ -331,6 +336,10 @@ def _run(args: argparse.Namespace) -> int:
         )
         print_summary(report, args.json)
         return 0
+    if args.command == "train":
+        from clients.train.command import train_command
+
+        return train_command(args)
     if args.command == "scenarios":
         from pathlib import Path
 

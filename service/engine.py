@@ -24,6 +24,7 @@ from service.backends.base import (
 )
 from service.backends.classical import ClassicalSegmenter
 from service.backends.heuristic import HeuristicReasoner
+from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter
 from service.backends.road_surface import off_road_mask
 from service.core.camera import Intrinsics
 from service.core.fusion import FusionWeights, Hazard, HazardBreakdown, fuse_risk_map
@@ -59,12 +60,15 @@ def build_segmenter(settings: Settings, device: str) -> Segmenter:
         from service.backends.grounded_sam import GroundedSamSegmenter  # transformers only when it is used
 
         return GroundedSamSegmenter(str(settings.gdino_path), str(settings.sam_path), device)
+    if settings.segmenter == "learned":
+        return LearnedSegmenter(settings.segmenter_weights or DEFAULT_WEIGHTS, device)
     return ClassicalSegmenter()
 
 
 def segmenter_name(settings: Settings) -> str:
     """The segmenter's name without loading it (that happens on the workers)."""
-    return "grounded-sam" if settings.segmenter == "grounded-sam" else ClassicalSegmenter.name
+    names = {"grounded-sam": "grounded-sam", "learned": LearnedSegmenter.name}
+    return names.get(settings.segmenter, ClassicalSegmenter.name)
 
 
 def build_depth_estimator(settings: Settings, device: str) -> DepthEstimator | None:

@@ -1,0 +1,83 @@
+"""Training samples: the network's inputs and per-pixel class labels at its internal size, from the simulator."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from clients.sim.generate import TUNING_SEED_LIMIT, generate_scenario
+from clients.sim.render import Frame, Renderer
+from clients.sim.scenario import Scenario
+from clients.sim.sensors import DEPTH_MODELS, sensed_depth
+from clients.sim.world import Hazard, truth_label
+from service.backends.segnet import CLASSES, INPUT_SIZE, model_inputs
+from service.core.camera import CameraMount, Intrinsics
+from service.core.road_plane import road_geometry
+
+RENDER_SCALE = 2
+"""Frames are rendered at this multiple of the internal size (not the scenario camera's 640–1280 pixels, which
+would cost several times more per frame) and area-downsampled like the service's frames."""
+
+
+@dataclass(frozen=True)
+class Sample:
+    inputs: np.ndarray
+    """(5, h, w) float32 (``segnet.model_inputs``)."""
+    labels: np.ndarray
+    """(h, w) uint8 class indices (``segnet.CLASSES``; ``segnet.IGNORE`` = no loss)."""
+
+
+def class_map(instances: np.ndarray, hazards: tuple[Hazard, ...]) -> np.ndarray:
+    """(H, W) uint8 class of every pixel of a rendered frame's instance image."""
+    lookup = np.array([0, *(CLASSES.index(truth_label(hazard)) for hazard in hazards)], dtype=np.uint8)
+    return lookup[instances]
+
+
+def frame_height(frame: Frame, depth: np.ndarray | None) -> np.ndarray | None:
+    """Metres above the road plane fitted to ``depth`` (NaN where unknown); None without depth or a plane."""
+    geometry = None if depth is None else road_geometry(depth, frame.intrinsics)
+    if geometry is None:
+        return None
+    height = geometry.height.numpy().copy()
+    height[~geometry.valid.numpy()] = np.nan
+    return height
+
+
+def sim_samples(seed: int, count: int, size: tuple[int, int] = INPUT_SIZE) -> list[Sample]:
+    """``count`` frames of generated scenario ``seed`` (``sim_sample``); the scenario is generated once."""
+    if seed >= TUNING_SEED_LIMIT:
+        raise ValueError(f"scenario seed {seed} is held out (train only below {TUNING_SEED_LIMIT})")
+    scenario = generate_scenario(seed)
+    renderer = Renderer(*_camera(scenario, size))
+    return [sim_sample(scenario, renderer, index, size) for index in range(count)]
+
+
+def _camera(scenario: Scenario, size: tuple[int, int]) -> tuple[Intrinsics, CameraMount]:
+    width = size[0] * RENDER_SCALE
+    height = round(width * scenario.camera.height / scenario.camera.width)
+    camera = scenario.camera
+    mount = CameraMount(height=camera.height_m, pitch=math.radians(camera.pitch_deg), forward=camera.forward_m)
+    return Intrinsics.from_fov(width, height, math.radians(camera.fov_deg)), mount
+
+
+def sim_sample(scenario: Scenario, renderer: Renderer, index: int, size: tuple[int, int] = INPUT_SIZE) -> Sample:
+    """Frame ``index`` of a scenario: a random trial (layout jitter, look, lighting), a random viewpoint 2–35 m
+    before one of its hazards (nearer ones likelier) (across both lanes, yawed and leaned), a random depth sensor."""
+    rng = np.random.default_rng([scenario.seed, index, 25])
+    trial = scenario.trial(int(rng.integers(scenario.trials)))
+    world, road = trial.world, trial.world.road
+    hazard = world.hazards[int(rng.integers(len(world.hazards)))]
+    hazard_s, _ = road.to_road(hazard.x, hazard.y)
+    s = float(hazard_s) - (2.0 + 33.0 * float(rng.random()) ** 2)
+    x, y = road.to_world(s, float(rng.uniform(-1.2, 4.6)))
+    yaw = float(road.centerline(s)[2]) + float(rng.normal(0.0, 0.04))
+    lean = float(np.clip(rng.normal(0.0, 0.15), -0.5, 0.5))
+    frame = renderer.render(world, trial.appearance, float(x), float(y), yaw, lean, rng, True)
+    # The sensor's noise follows the scenario camera's own focal length, not the smaller rendering's.
+    sensor = DEPTH_MODELS[int(rng.integers(len(DEPTH_MODELS)))]
+    depth = sensed_depth(sensor, frame.depth, frame.image, trial.intrinsics.fx, rng)
+    labels = cv2.resize(class_map(frame.instances, world.hazards), size, interpolation=cv2.INTER_NEAREST)
+    return Sample(model_inputs(frame.image, frame_height(frame, depth), size), labels)

@@ -1,0 +1,124 @@
+"""The learned segmenter (``ARAS_SEGMENTER=learned``): SegNet (``segnet``), trained on simulated frames only.
+
+The network runs at its small internal size. For each label asked for, the margin of its classes' probability
+over the best other class is resized to the frame, and its connected regions where that margin is positive become
+Segments, their confidence c_conf the labels' mean probability over the region. With
+metric depth, the relief rule's potholes (``relief``) and the network's are merged: a region of their union is one
+pothole, with the higher of the two confidences, so a hole both find is never counted twice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from service.backends.base import MetricDepth, Segment
+from service.backends.classical import cue_kinds
+from service.backends.relief import find_depressions
+from service.backends.segnet import CLASSES, load_weights, model_inputs
+from service.core.masks import frame_components
+
+DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segnet.pt"
+"""The shipped weights, trained on simulated frames only; their model card is ``segnet.json`` beside them."""
+POTHOLE, WATER_FILLED, PUDDLE, GRAVEL, CONE, SIGN = range(1, len(CLASSES))
+_KIND_CLASSES = {"pothole": (POTHOLE, WATER_FILLED), "puddle": (PUDDLE,), "gravel": (GRAVEL,), "traffic cone": (CONE,)}
+_MIN_PIXELS = 4
+
+
+def label_classes(label: str) -> tuple[int, ...]:
+    """The network's classes a label asks for: those of its cue kinds (``cue_kinds``), a water-filled pothole's
+    own class for that label, and the sign class for any sign; () when it names none."""
+    kinds = cue_kinds(label)
+    if set(kinds) == {"pothole", "puddle"}:
+        return (WATER_FILLED,)
+    classes = [index for kind in kinds for index in _KIND_CLASSES.get(kind, ())]
+    if "sign" in (word.removesuffix("s") for word in label.lower().split()):
+        classes.append(SIGN)
+    return tuple(classes)
+
+
+def claim_classes(labels: Sequence[str]) -> dict[str, tuple[int, ...]]:
+    """Each class for one label only, the most specific one asking for it ("water-filled pothole" before
+    "pothole"), so that no pixel is reported twice; labels left with no class are left out."""
+    claimed: set[int] = set()
+    answer: dict[str, tuple[int, ...]] = {}
+    for label in sorted(dict.fromkeys(labels), key=lambda name: len(label_classes(name))):
+        mine = tuple(index for index in label_classes(label) if index not in claimed)
+        if mine:
+            answer[label] = mine
+            claimed.update(mine)
+    return answer
+
+
+class LearnedSegmenter:
+    """Segmenter protocol on the trained network; one Segment per connected region of a requested label's classes."""
+
+    name = "segnet (trained on simulated frames only)"
+
+    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> None:
+        loaded = load_weights(weights)  # a ModelLoadError naming the file fails the worker's load, so /readyz 503
+        self.card = loaded.card
+        self.input_size = loaded.input_size
+        self.device = torch.device(device)
+        self.model = loaded.model.to(self.device)
+
+    @torch.inference_mode()
+    def probabilities(self, frame: np.ndarray, depth: MetricDepth | None) -> np.ndarray:
+        """(classes, h, w) float32 class probabilities at the internal size."""
+        geometry = None if depth is None else depth.geometry
+        height = None
+        if geometry is not None:
+            height = geometry.height.numpy().copy()
+            height[~geometry.valid.numpy()] = np.nan
+        inputs = torch.from_numpy(model_inputs(frame, height, self.input_size))[None].to(self.device)
+        return self.model(inputs)[0].softmax(0).float().cpu().numpy()
+
+    def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
+        wanted = claim_classes(labels)
+        if not wanted:
+            return []
+        size = frame.shape[1], frame.shape[0]
+        probs = self.probabilities(frame, depth)
+        segments = []
+        for label, indices in wanted.items():
+            group = probs[list(indices)].sum(axis=0)
+            margin = group - np.delete(probs, indices, axis=0).max(axis=0)
+            relief = []
+            if POTHOLE in indices and depth is not None:
+                relief = [(hole.mask, hole.strength) for hole in find_depressions(depth)]
+            if (margin > 0).any():
+                # The margin over the best other class is resized, not the labels: region edges then fall between
+                # the internal pixels. Only a label the network found anywhere is resized at all.
+                mask = cv2.resize(margin, size, interpolation=cv2.INTER_LINEAR) > 0
+                confidence = cv2.resize(group, size, interpolation=cv2.INTER_LINEAR)
+            elif relief:
+                mask, confidence = np.zeros(frame.shape[:2], dtype=bool), np.zeros(frame.shape[:2], np.float32)
+            else:
+                continue
+            segments += [Segment(label, region, score) for region, score in _regions(mask, confidence, relief)]
+        return segments
+
+
+def _regions(
+    mask: np.ndarray, confidence: np.ndarray, extra: Sequence[tuple[np.ndarray, float]]
+) -> list[tuple[np.ndarray, float]]:
+    """The connected regions of ``mask`` united with ``extra`` regions, each with the higher of the network's mean
+    confidence over its pixels of ``mask`` and the strengths of the ``extra`` regions in it."""
+    union = mask.copy()
+    for region, _ in extra:
+        union |= region
+    count, components, stats = frame_components(union)
+    regions = []
+    for index in range(1, count):
+        if stats[index, cv2.CC_STAT_AREA] < _MIN_PIXELS:
+            continue
+        region = components == index
+        found = region & mask
+        score = float(confidence[found].mean()) if found.any() else 0.0
+        score = max([score, *(strength for other, strength in extra if (other & region).any())])
+        regions.append((region, score))
+    return regions

@@ -1,0 +1,136 @@
+"""The learned hazard segmenter's network, its inputs and its weights file (a small encoder–decoder in torch).
+
+Why this shape: the budget is ~10 ms a frame on one CPU core, which rules out any pretrained backbone (none can be
+downloaded here anyway) and leaves ~150 MFLOP at 192×112. A three-level U-Net-like encoder–decoder (strided convs
+down to 1/8, skip connections back up to 1/2, then bilinear to the input) keeps the thin, distant hazards that a
+plain 1/8-stride head would blur away, at ~0.1 M parameters (about 0.2 MB of float16 weights).
+
+Inputs, (5, H, W) at the model's internal size: RGB in [-0.5, 0.5]; the height above the fitted road plane in
+decimetres, clipped to [-2, 3] (a pothole's few centimetres below the plane matter, a cone's metre does not); and
+a 0/1 channel saying where that height is known. Without depth both depth channels are 0, so one model serves
+ideal, stereo and RGB-only frames (it is trained with the depth dropped at random).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from service.backends.local_models import ModelLoadError
+
+CLASSES = ("background", "pothole", "water-filled pothole", "puddle", "gravel", "traffic cone", "roadwork sign")
+"""Per-pixel classes, in the order of the network's outputs."""
+IGNORE = 255
+"""A label-image value that no loss is computed on."""
+IN_CHANNELS = 5
+INPUT_SIZE = (192, 112)
+"""(width, height) the frame is resized to: 16:9-ish, the generator's and most dash cameras' aspect."""
+HEIGHT_SCALE_M = 0.1
+HEIGHT_CLIP = (-2.0, 3.0)
+FORMAT = "aras-segnet-1"
+
+
+def _conv(inputs: int, outputs: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(inputs, outputs, 3, stride, dilation, dilation=dilation, bias=False),
+        nn.BatchNorm2d(outputs),
+        nn.ReLU(inplace=True),
+    )
+
+
+class SegNet(nn.Module):
+    """(N, 5, H, W) inputs -> (N, len(CLASSES), H, W) logits; H and W multiples of 8."""
+
+    def __init__(self, width: int = 16) -> None:
+        super().__init__()
+        self.width = width
+        self.down1 = _conv(IN_CHANNELS, width, 2)
+        self.down2 = nn.Sequential(_conv(width, 2 * width, 2), _conv(2 * width, 2 * width))
+        # Dilation widens the deepest features' view (a puddle's edge against the road around it) at no cost.
+        self.down3 = nn.Sequential(_conv(2 * width, 4 * width, 2), _conv(4 * width, 4 * width, dilation=2))
+        self.up2 = _conv(6 * width, 2 * width)
+        self.up1 = _conv(3 * width, width)
+        self.head = nn.Conv2d(width, len(CLASSES), 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d1 = self.down1(x)
+        d2 = self.down2(d1)
+        d3 = self.down3(d2)
+        u2 = self.up2(torch.cat([_resize(d3, d2), d2], 1))
+        u1 = self.up1(torch.cat([_resize(u2, d1), d1], 1))
+        return _resize(self.head(u1), x)
+
+
+def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return nn.functional.interpolate(x, size=like.shape[-2:], mode="bilinear")
+
+
+def model_inputs(frame: np.ndarray, height_m: np.ndarray | None, size: tuple[int, int] = INPUT_SIZE) -> np.ndarray:
+    """(5, h, w) float32 network input of an (H, W, 3) uint8 BGR frame and, where known, its (H, W) height above
+    the road plane in metres (NaN = unknown)."""
+    width, height = size
+    small = cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA)
+    out = np.zeros((IN_CHANNELS, height, width), dtype=np.float32)
+    out[:3] = small[:, :, ::-1].transpose(2, 0, 1) / np.float32(255.0) - np.float32(0.5)
+    if height_m is not None:
+        known = np.isfinite(height_m)
+        scaled = np.clip(np.where(known, height_m, 0.0) / HEIGHT_SCALE_M, *HEIGHT_CLIP).astype(np.float32)
+        weight = cv2.resize(known.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+        summed = cv2.resize(scaled * known, (width, height), interpolation=cv2.INTER_AREA)
+        # The mean height of the known pixels under each input pixel, not diluted by the unknown ones.
+        out[3] = np.where(weight > 0, summed / np.maximum(weight, 1e-6), 0.0)
+        out[4] = weight > 0.5
+    return out
+
+
+@dataclass(frozen=True)
+class Weights:
+    model: SegNet
+    card: dict[str, Any]
+    """The model card (``model_card`` of the training run): classes, input size, data, held-out IoU."""
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        width, height = self.card["input_size"]
+        return int(width), int(height)
+
+
+def save_weights(path: Path, model: SegNet, card: dict[str, Any]) -> None:
+    """The weights (float16, half the file) with their card inside, written whole or not at all."""
+    state = {key: value.half() if value.is_floating_point() else value for key, value in model.state_dict().items()}
+    payload = {"format": FORMAT, "width": model.width, "card": card, "state": state}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", delete=False) as handle:
+        torch.save(payload, handle)
+    os.replace(handle.name, path)
+
+
+def load_weights(path: str | Path, setting: str = "ARAS_SEGMENTER_WEIGHTS") -> Weights:
+    """The network in eval mode on the CPU; a ModelLoadError naming ``setting`` and the file when it is missing,
+    unreadable, of another format or for other classes."""
+    where = f"{setting}={str(path)!r}"
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as error:
+        raise ModelLoadError(f"{where}: no such file") from error
+    except Exception as error:  # torch.load raises many kinds for a file that is not a weights file
+        raise ModelLoadError(f"{where} could not be read as segmenter weights: {error}") from error
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ModelLoadError(f"{where} is not an ARAS segmenter weights file (format {FORMAT})")
+    card = payload.get("card") or {}
+    if tuple(card.get("classes", ())) != CLASSES:
+        raise ModelLoadError(f"{where} has classes {card.get('classes')}, the service needs {list(CLASSES)}")
+    model = SegNet(int(payload["width"]))
+    try:
+        model.load_state_dict({key: value.float() for key, value in payload["state"].items()})
+    except (RuntimeError, KeyError, AttributeError) as error:
+        raise ModelLoadError(f"{where} does not fit the network: {error}") from error
+    return Weights(model.eval(), card)
