@@ -11,7 +11,7 @@ from pathlib import Path
 
 from clients.sim.generate import HELD_OUT_SEEDS, TUNING_SEED_LIMIT
 from clients.train.datasets import DatasetError
-from clients.train.loop import CheckpointError, TrainConfig, build_data, model_card, train
+from clients.train.loop import CheckpointError, TrainConfig, model_card, train
 from service.backends.learned import DEFAULT_WEIGHTS
 
 REGRESSION_SEEDS = (10_000, 10_001)
@@ -41,8 +41,7 @@ def train_command(args: argparse.Namespace) -> int:
     checkpoint = args.checkpoint or args.out.with_name(args.out.name + ".ckpt")
     started = time.monotonic()
     try:
-        data = build_data(config, progress=True)
-        state = train(config, checkpoint, resume=args.resume, data=data)
+        state = train(config, checkpoint, resume=args.resume)
     except (DatasetError, CheckpointError) as error:
         print(f"aras train segmenter: {error}", file=sys.stderr)
         return 2
@@ -51,7 +50,7 @@ def train_command(args: argparse.Namespace) -> int:
     from service.backends.learned import LearnedSegmenter
     from service.backends.segnet import load_weights, save_weights
 
-    card = model_card(config, state, data, seconds, {})
+    card = model_card(config, state, seconds, {})
     save_weights(args.out, state.model, card)  # written first so the held-out scoring runs the saved weights
     segmenter = LearnedSegmenter(args.out)
     if args.held_out:

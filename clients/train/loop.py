@@ -117,6 +117,8 @@ class State:
     optimizer: torch.optim.Optimizer
     step: int = 0
     losses: list[float] = dataclasses.field(default_factory=list)
+    frames: int = 0
+    """Training samples the run draws from."""
 
 
 def new_state(config: TrainConfig) -> State:
@@ -131,6 +133,7 @@ def save_checkpoint(path: Path, state: State, config: TrainConfig) -> None:
         "config": dataclasses.asdict(config),
         "step": state.step,
         "losses": state.losses,
+        "frames": state.frames,
         "model": state.model.state_dict(),
         "optimizer": state.optimizer.state_dict(),
     }
@@ -159,7 +162,7 @@ def load_checkpoint(path: Path, config: TrainConfig) -> State:
     state = new_state(config)
     state.model.load_state_dict(payload["model"])
     state.optimizer.load_state_dict(payload["optimizer"])
-    state.step, state.losses = int(payload["step"]), list(payload["losses"])
+    state.step, state.losses, state.frames = int(payload["step"]), list(payload["losses"]), int(payload["frames"])
     return state
 
 
@@ -216,20 +219,21 @@ class Progress:
         )
 
 
-def train(
-    config: TrainConfig, checkpoint: Path, resume: bool = False, progress: bool = True, data: Data | None = None
-) -> State:
-    """A whole run: the data, a new state (or the checkpoint's, when ``resume`` and it exists), every step."""
+def train(config: TrainConfig, checkpoint: Path, resume: bool = False, progress: bool = True) -> State:
+    """A whole run: a new state (or the checkpoint's, when ``resume`` and it exists), the data, every step left. A
+    checkpoint that has every step already is finished without rendering the data again."""
     torch.set_num_threads(config.threads)
-    data = data or build_data(config, progress)
-    state = load_checkpoint(checkpoint, config) if resume and checkpoint.exists() else new_state(config)
+    state = load_checkpoint(checkpoint, config) if resume and checkpoint.exists() else None
+    if state is not None and state.step >= config.steps:
+        return state
+    data = build_data(config, progress)
+    state = state or new_state(config)
+    state.frames = len(data.labels)
     bar = Progress("train", config.steps, state.step) if progress else None
     return train_steps(state, data, config, config.steps, bar, checkpoint)
 
 
-def model_card(
-    config: TrainConfig, state: State, data: Data, seconds: float, held_out: dict[str, Any]
-) -> dict[str, Any]:
+def model_card(config: TrainConfig, state: State, seconds: float, held_out: dict[str, Any]) -> dict[str, Any]:
     """What the weights file says of itself: classes, input, training data and seeds, held-out IoU."""
     return {
         "name": "segnet, trained on simulated frames only",
@@ -242,10 +246,11 @@ def model_card(
             "data": "procedurally generated simulator frames (clients/sim/generate.py), no real images"
             + (f", plus user datasets {list(config.datasets)}" if config.datasets else ""),
             "scenario_seeds": [config.first_scenario, config.first_scenario + config.scenarios - 1],
-            "frames": len(data.labels),
+            "frames": state.frames,
+            "steps_trained": state.step,
             "config": dataclasses.asdict(config),
             "final_loss": float(np.mean(state.losses[-50:])) if state.losses else None,
-            "seconds": round(seconds, 1),
+            "wall_s_of_last_invocation": round(seconds, 1),
         },
         "held_out": held_out,
     }

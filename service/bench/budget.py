@@ -2,11 +2,12 @@
 
 Over HTTP (``aras serve`` in its own process unless ``--url``): /plan and /reason at concurrency 1, /riskmap on a
 simulator frame and on the synthetic one, 64 concurrent identical /reason misses against the reasoner's call
-count, /plan's saturated throughput against /livez's through a bare keep-alive client, and /plan in an open loop
-at half that rate against its concurrency-1 p50. In this process, after the server is gone so they do not compete
-for the CPU: the planner against its per-rollout reference, risk fusion alone, 32 plans through a WorkerPool
-batched against one at a time, and where a /plan's time goes stage by stage (``plan_path``). Targets are
-ratios where absolute times vary between days on a shared machine.
+count, /plan's saturated throughput against /livez's through a bare keep-alive client, /plan in an open loop
+at half that rate against its concurrency-1 p50, and /riskmap with the learned segmenter against the classical
+one (``segmenters``). In this process, after the servers are gone so they do not compete for the CPU: the planner
+against its per-rollout reference, risk fusion alone, 32 plans through a WorkerPool batched against one at a time,
+where a /plan's time goes stage by stage (``plan_path``), and the learned segmenter's network beside the
+classical segmenter. Targets are ratios where absolute times vary between days on a shared machine.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from clients.loadtest.runner import client_for, run_open_loop, send
 from service.bench.http import median_ms
 from service.bench.plan_path import plan_path_stages
 from service.bench.planner import CASES, HEIGHT, WIDTH, benchmark_hazards, fusion_benchmark, run_planner_benchmark
+from service.bench.segmenters import riskmap_p50s, segmenter_timings
 from service.bench.served import metric_value
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.core.fusion import fuse_risk_map
@@ -312,6 +314,30 @@ async def _batching(device: str, rounds: int) -> Figure:
     )
 
 
+def _segmenter_riskmaps(requests: int) -> Figure:
+    p50 = riskmap_p50s(Payloads(render_shots(8)), requests)
+    return Figure(
+        "riskmap_learned_over_classical",
+        "/riskmap p50 with ARAS_SEGMENTER=learned over classical's, 640x360 simulator frames with depth, same run",
+        p50["learned"] / p50["classical"],
+        "ratio",
+        1.2,
+        detail={f"{name}_p50_ms": round(value, 2) for name, value in p50.items()} | {"requests": requests},
+    )
+
+
+def _segmenter_network() -> Figure:
+    timings = segmenter_timings()
+    return Figure(
+        "segmenter_network_ms",
+        f"the learned segmenter's network at {timings['internal_size']} on a {timings['frame']} frame, one thread",
+        float(timings["network_ms"]),
+        "ms",
+        10.0,
+        detail={key: round(value, 2) if isinstance(value, float) else value for key, value in timings.items()},
+    )
+
+
 def run_budget(
     url: str | None = None,
     requests: int = 300,
@@ -322,6 +348,8 @@ def run_budget(
 ) -> dict[str, Any]:
     load_before = os.getloadavg()
     figures = _http_figures(url, requests, connections, saturate_s)
+    if url is None:  # two services of our own, one per segmenter
+        figures.append(_segmenter_riskmaps(max(10, requests // 5)))
     figures.append(asyncio.run(_batching(device, rounds)))
     planner = run_planner_benchmark(device, repeats=10)
     largest = planner["cases"][len(CASES) - 1]
@@ -351,6 +379,7 @@ def run_budget(
             detail={"torch_threads": torch.get_num_threads()},
         )
     )
+    figures.append(_segmenter_network())
     return {
         "figures": [figure.entry() for figure in figures],
         "all_hold": all(figure.holds for figure in figures),

@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 import torch
 
+from clients.train import loop
 from clients.train.loop import (
     CheckpointError,
     TrainConfig,
@@ -14,6 +15,7 @@ from clients.train.loop import (
     load_checkpoint,
     new_state,
     save_checkpoint,
+    train,
     train_steps,
 )
 from clients.train.samples import sim_samples
@@ -66,3 +68,15 @@ def test_a_checkpoint_of_other_settings_or_no_checkpoint_is_refused_naming_the_f
     garbage.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match=r"garbage\.ckpt"):
         load_checkpoint(garbage, CONFIG)
+
+
+def test_a_checkpoint_with_every_step_finishes_without_rendering_the_data_again(data, tmp_path, monkeypatch):
+    checkpoint = tmp_path / "run.ckpt"
+    done = train_steps(new_state(CONFIG), data, CONFIG, CONFIG.steps, checkpoint=checkpoint)
+
+    def no_data(*args: object) -> None:
+        raise AssertionError("the data were built again")
+
+    monkeypatch.setattr(loop, "build_data", no_data)
+    finished = train(CONFIG, checkpoint, resume=True, progress=False)
+    assert finished.step == CONFIG.steps and finished.losses == done.losses

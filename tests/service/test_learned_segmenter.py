@@ -1,0 +1,122 @@
+"""The learned segmenter: the shipped weights and their card, merging with relief, weights checked at start-up,
+and /riskmap with it over HTTP."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from clients.sim.generate import generate_scenario
+from clients.sim.perception import LABELS, approach_frames
+from clients.train.command import REGRESSION
+from clients.train.heldout import held_out_iou
+from service.app import create_app
+from service.backends.base import MetricDepth
+from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter, _regions, claim_classes, label_classes
+from service.backends.local_models import ModelLoadError
+from service.backends.segnet import CLASSES, SegNet, load_weights, save_weights
+from service.imaging import encode_depth_png
+from service.server import serving_in_thread
+from service.settings import Settings
+from tests.service.conftest import Sample
+
+
+@pytest.fixture(scope="module")
+def segmenter() -> LearnedSegmenter:
+    torch.set_num_threads(1)
+    return LearnedSegmenter()
+
+
+def test_the_shipped_weights_are_small_and_their_card_says_what_they_are(segmenter: LearnedSegmenter):
+    assert DEFAULT_WEIGHTS.stat().st_size <= 10 * 1024 * 1024
+    card = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert card == json.loads(json.dumps(segmenter.card))  # the JSON beside the weights is the card inside them
+    assert "simulated frames only" in card["name"] and "simulated frames only" in segmenter.name
+    assert card["classes"] == list(CLASSES)
+    first, last = card["training"]["scenario_seeds"]
+    assert 0 <= first <= last < 10_000  # disjoint from the held-out benchmark seeds
+    assert all(seed >= 10_000 for seed in card["held_out"]["seeds"])
+
+
+def test_masks_have_the_frames_size(segmenter: LearnedSegmenter):
+    _, frame = next(iter(approach_frames(generate_scenario(3), 0, (8.0,))))
+    for depth in (MetricDepth(frame.depth, frame.intrinsics), None):
+        for segment in segmenter.segment(frame.image, LABELS, depth):
+            assert segment.mask.shape == frame.image.shape[:2] and segment.mask.dtype == bool
+            assert 0.0 <= segment.confidence <= 1.0
+
+
+def test_the_shipped_weights_keep_their_cards_iou_on_a_small_held_out_set(segmenter: LearnedSegmenter):
+    measured, recorded = held_out_iou(segmenter, **REGRESSION), segmenter.card["regression"]
+    for sensor in REGRESSION["sensors"]:
+        for label, row in recorded[sensor]["labels"].items():
+            if row["iou"] is not None:
+                assert measured[sensor]["labels"][label]["iou"] == pytest.approx(row["iou"], abs=0.05), (sensor, label)
+
+
+def test_labels_name_classes_and_each_class_goes_to_one_label():
+    assert label_classes("Potholes") == (1, 2) and label_classes("water-filled pothole") == (2,)
+    assert label_classes("roadwork sign") == (6,) and label_classes("cone") == (5,) and label_classes("car") == ()
+    assert claim_classes(["pothole", "water-filled pothole", "car"]) == {"water-filled pothole": (2,), "pothole": (1,)}
+
+
+def test_a_pothole_found_by_relief_and_by_the_network_is_one_region_with_the_higher_confidence():
+    network = np.zeros((40, 60), bool)
+    network[10:20, 10:30] = True
+    confidence = np.full(network.shape, 0.6, np.float32)
+    overlapping, elsewhere = np.zeros_like(network), np.zeros_like(network)
+    overlapping[15:25, 20:35] = True
+    elsewhere[30:35, 45:55] = True
+    regions = _regions(network, confidence, [(overlapping, 0.9), (elsewhere, 0.4)])
+    assert len(regions) == 2
+    (merged, merged_score), (alone, alone_score) = sorted(regions, key=lambda region: -region[0].sum())
+    assert (merged == (network | overlapping)).all() and merged_score == pytest.approx(0.9)
+    assert (alone == elsewhere).all() and alone_score == pytest.approx(0.4)
+
+
+def test_weights_that_do_not_load_or_have_other_classes_are_named(tmp_path):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not weights")
+    with pytest.raises(ModelLoadError, match=r"ARAS_SEGMENTER_WEIGHTS=.*garbage\.pt"):
+        load_weights(garbage)
+    with pytest.raises(ModelLoadError, match=r"missing\.pt.*no such file"):
+        load_weights(tmp_path / "missing.pt")
+    other = tmp_path / "other.pt"
+    save_weights(other, SegNet(8), {"classes": ["background", "car"], "input_size": [64, 32]})
+    with pytest.raises(ModelLoadError, match=r"other\.pt' has classes"):
+        load_weights(other)
+
+
+def test_readyz_stays_503_and_the_log_names_weights_that_do_not_load(tmp_path, caplog: pytest.LogCaptureFixture):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not weights")
+    settings = Settings(devices="cpu", segmenter="learned", segmenter_weights=str(garbage))
+    with (
+        caplog.at_level(logging.ERROR),
+        serving_in_thread(create_app(settings)) as url,
+        httpx.Client(base_url=url, timeout=30) as client,
+    ):
+        assert client.get("/readyz").status_code == 503
+    assert str(garbage) in caplog.text
+
+
+def test_riskmap_over_http_with_the_learned_segmenter(sample: Sample):
+    settings = Settings(devices="cpu", segmenter="learned")
+    with serving_in_thread(create_app(settings)) as url, httpx.Client(base_url=url, timeout=60) as client:
+        assert client.get("/readyz").status_code == 200
+        form = {"speed": "8", "mode": "no-vlm", **{key: repr(value) for key, value in sample.intrinsics.items()}}
+        depth = ("d.png", encode_depth_png(sample.scene.depth), "image/png")
+        response = client.post(
+            "/riskmap", files={"image": ("f.jpg", sample.jpeg, "image/jpeg"), "depth": depth}, data=form
+        )
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["segmenter"] == LearnedSegmenter.name
+    assert (body["width"], body["height"]) == (sample.scene.depth.shape[1], sample.scene.depth.shape[0])
+    potholes = [hazard for hazard in body["hazards"] if hazard["label"] == "pothole"]
+    assert len(potholes) == 1 and potholes[0]["depth_status"] == "ok"  # found by relief, once, its depth measured
