@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from clients.train.config import TrainConfig
 from clients.train.datasets import load_dataset
 from clients.train.samples import Sample, sim_samples
 from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, SegNet
@@ -28,25 +29,6 @@ from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, SegNet
 BACKGROUND_WEIGHT = 0.3
 """The loss weight of a background pixel against a hazard's 1: hazards are a percent of the pixels, and at equal
 weight the network learns to find none; much lower and it paints distractors."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 2000
-    batch: int = 16
-    lr: float = 3e-3
-    seed: int = 0
-    first_scenario: int = 0
-    """Generated scenario seeds ``first_scenario …`` (all below the held-out range)."""
-    scenarios: int = 400
-    frames_per_scenario: int = 4
-    width: int = 16
-    depth_dropout: float = 0.3
-    """Share of training samples whose depth channels are zeroed, so the network works without depth too."""
-    datasets: tuple[str, ...] = ()
-    """User datasets (``clients.train.datasets``), trained on beside the simulated frames."""
-    checkpoint_every: int = 100
-    threads: int = 1
 
 
 @dataclass(frozen=True)

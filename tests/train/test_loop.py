@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from clients.train import loop
+from clients.train.config import TrainConfig
 from clients.train.loop import (
     CheckpointError,
-    TrainConfig,
     build_data,
     load_checkpoint,
     new_state,
