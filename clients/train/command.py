@@ -16,6 +16,14 @@ REGRESSION_SEEDS = (10_000, 10_001)
 REGRESSION = {"seeds": REGRESSION_SEEDS, "trials": 1, "distances_m": (20.0, 12.0, 6.0), "sensors": ("ideal", "none")}
 
 
+_DESTS = {"scenarios": "scenario_count"}
+"""Options spelled apart from their TrainConfig field: ``aras``'s ``--scenarios`` is always a list of files."""
+
+
+def _dest(name: str) -> str:
+    return _DESTS.get(name, name)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = TrainConfig()
     parser.add_argument("--out", type=Path, help="weights file, its card .json beside it (default: the shipped one)")
@@ -25,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--held-out", type=int, default=10, help="held-out scenarios scored for the card (0: none)")
     for field in dataclasses.fields(TrainConfig):
         if field.name != "datasets":
-            flag = "--" + field.name.replace("_", "-")
+            flag = "--" + _dest(field.name).replace("_", "-")
             parser.add_argument(flag, type=type(getattr(defaults, field.name)), default=getattr(defaults, field.name))
 
 
@@ -39,7 +47,7 @@ def train_command(args: argparse.Namespace) -> int:
     from service.backends.segnet import load_weights, save_weights
 
     names = [field.name for field in dataclasses.fields(TrainConfig) if field.name != "datasets"]
-    config = TrainConfig(**{name: getattr(args, name) for name in names}, datasets=tuple(args.dataset))
+    config = TrainConfig(**{name: getattr(args, _dest(name)) for name in names}, datasets=tuple(args.dataset))
     if config.first_scenario + config.scenarios > TUNING_SEED_LIMIT or config.first_scenario < 0:
         print(f"aras train segmenter: scenario seeds must lie in 0-{TUNING_SEED_LIMIT - 1}", file=sys.stderr)
         return 2

@@ -131,7 +131,7 @@ def test_the_cli_refuses_a_malformed_dataset_before_training_and_writes_nothing(
     broken = tmp_path / "broken.json"
     broken.write_text("[]")
     out = tmp_path / "weights" / "segnet.pt"
-    code = main(["train", "segmenter", "--dataset", str(broken), "--out", str(out), "--scenarios", "1"])
+    code = main(["train", "segmenter", "--dataset", str(broken), "--out", str(out), "--scenario-count", "1"])
     assert code == 2
     assert "broken.json" in capsys.readouterr().err
     assert not out.parent.exists()
