@@ -15,6 +15,7 @@ from service.api.keys import load_keys
 from service.api.middleware import BodyLimitMiddleware, InFlightLimitMiddleware, ObservabilityMiddleware
 from service.api.routes import dashboard, health, plan, reason, riskmap
 from service.cache.fallback import FallbackStore
+from service.cache.hazard_memories import HazardMemoryStore
 from service.cache.riskmaps import RiskMapStore
 from service.cache.scene_cache import CacheSettings, SceneCache
 from service.cache.stores import MemoryStore, RedisStore, Store
@@ -87,6 +88,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store=store,
             scenes=SceneCache(store, cache_settings, metrics),
             riskmaps=RiskMapStore(store, settings.riskmap_ttl_s, metrics),
+            memories=HazardMemoryStore(store, settings.memory_ttl_s),
             reasoner_model=reasoner.model,
             prompt_version=reasoner.prompt_version,
             segmenter_name=segmenter_name(settings),

@@ -67,6 +67,12 @@ def _loop_arguments(parser: argparse.ArgumentParser, default_jobs: int = 1) -> N
         "map while this frame's is made)",
     )
     parser.add_argument(
+        "--no-memory",
+        action="store_true",
+        help="send no camera pose with /riskmap: the service keeps no hazard memory for the trials, and /plan sees "
+        "only each frame's view (default: each trial's stream remembers its hazards on the ground)",
+    )
+    parser.add_argument(
         "--latency",
         default="measured",
         help="how the service's time is charged to the bike: measured (each request's round trip, the default), "
@@ -100,6 +106,18 @@ def _replicas(args: argparse.Namespace) -> int:
     return args.replicas or min(args.jobs, os.cpu_count() or 1)
 
 
+_METHODS = ("dwa", "no-vlm", "full", "oracle")
+"""clients.sim.loop.ALL_METHODS, spelled here so that the parser loads no simulator module."""
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    methods = tuple(method.strip() for method in text.split(",") if method.strip())
+    unknown = [method for method in methods if method not in _METHODS]
+    if unknown or not methods:
+        raise argparse.ArgumentTypeError(f"methods are a comma list of {', '.join(_METHODS)}; got {text!r}")
+    return methods
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -116,7 +134,11 @@ def _loop_settings(args: argparse.Namespace, keys: Credentials | None = None) ->
     except ValueError as error:
         raise CommandError(f"--latency: {error}") from None
     settings = LoopSettings(
-        riskmap_every=args.riskmap_every, pipeline=not args.sequential, depth=args.depth, latency=latency
+        riskmap_every=args.riskmap_every,
+        pipeline=not args.sequential,
+        depth=args.depth,
+        latency=latency,
+        memory=not args.no_memory,
     )
     return settings if keys is None else dataclasses.replace(settings, credentials=keys)
 
@@ -181,7 +203,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", required=True, help="a scenario JSON file (clients/sim/scenarios/ has some)")
     sim.add_argument(
         "--method",
-        choices=["dwa", "no-vlm", "full", "oracle"],
+        choices=_METHODS,
         default="full",
         help="oracle: the full method fed the renderer's ground-truth masks (an upper bound, not a method)",
     )
@@ -215,6 +237,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     evaluation.add_argument(
         "--count", type=_positive_int, default=200, help="--benchmark: the first N held-out scenarios (default: 200)"
+    )
+    evaluation.add_argument(
+        "--methods",
+        type=_methods,
+        default=_METHODS,
+        help=f"--benchmark: a comma list of the methods to ride (default: {','.join(_METHODS)})",
     )
     evaluation.add_argument(
         "--reasoner-latency",
@@ -286,6 +314,9 @@ def _parser() -> argparse.ArgumentParser:
     budget.add_argument("--requests", type=int, default=300, help="timed requests per concurrency-1 figure")
     budget.add_argument("--device", default="cpu", help="torch device of the in-process figures (default: cpu)")
     budget.add_argument("--json", action="store_true", help="print one JSON object")
+    slow = targets.add_parser("reasoner", help="/riskmap p50 and p99 with a slow stub VLM beside the embedded rules")
+    slow.add_argument("--delay", type=float, default=5.0, help="seconds the stub VLM takes to answer (default: 5)")
+    slow.add_argument("--requests", type=_positive_int, default=200, help="timed /riskmap per service (default: 200)")
     step = targets.add_parser("step", help="one closed-loop step's CPU cost, stage by stage, on simulator frames")
     step.add_argument("--frames", type=int, default=40, help="frames per paper scenario (default: 40)")
     loop = targets.add_parser("loop", help="CPU per closed-loop step over HTTP, service and simulator apart")
@@ -384,6 +415,13 @@ def _run(args: argparse.Namespace) -> int:
 
         print(json.dumps(run_overload(args.url, args.endpoint, args.rate, args.duration, args.target_ms)))
         return 0
+    if args.target == "reasoner":
+        from service.bench.slow_reasoner import run_slow_reasoner_benchmark
+
+        if not args.delay >= 0:
+            raise CommandError("--delay must be >= 0 seconds")
+        print(json.dumps(run_slow_reasoner_benchmark(args.delay, args.requests)))
+        return 0
     if args.target == "step":
         from service.bench.step import run_step_benchmark
 
@@ -447,6 +485,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         report = run_benchmark(
             args.count,
+            methods=args.methods,
             trials=args.trials or 1,
             urls=args.url,
             settings=_loop_settings(args, _keys(args)),

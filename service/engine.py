@@ -26,8 +26,9 @@ from service.backends.classical import ClassicalSegmenter
 from service.backends.heuristic import HeuristicReasoner
 from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter
 from service.backends.road_surface import off_road_mask
-from service.core.camera import Intrinsics
+from service.core.camera import Extrinsics, Intrinsics
 from service.core.fusion import FusionWeights, Hazard, HazardBreakdown, fuse_risk_map
+from service.core.hazard_memory import HazardMemory, remember
 from service.core.planner import Planner, PlanRequest, PlanResult
 from service.core.road_plane import DepthEstimate, depths_below_frame_plane, estimate_hazard_depths
 from service.core.standing import StandingObstacle, standing_obstacles
@@ -93,6 +94,15 @@ class LabelledRisk:
 
 
 @dataclass(frozen=True)
+class MemoryUpdate:
+    """Fuse the frame's map into its stream's hazard memory: the memory so far (None for a new stream) and the
+    camera pose the frame was taken from. The job's intrinsics are given with it."""
+
+    previous: HazardMemory | None
+    extrinsics: Extrinsics
+
+
+@dataclass(frozen=True)
 class RiskmapJob:
     frame: np.ndarray
     hazards: Sequence[LabelledRisk]
@@ -103,6 +113,7 @@ class RiskmapJob:
     """Labels segmented beside ``hazards``, with no contextual risk; never reported unlocalized."""
     segments: Sequence[Segment] | None = None
     """The client's own masks, one per hazard in ``hazards``' order: the segmenter is skipped."""
+    memory: MemoryUpdate | None = None
 
 
 @dataclass(frozen=True)
@@ -117,6 +128,8 @@ class RiskmapOutcome:
     """Segments that stand above the road, located from depth (none without metric depth)."""
     road: OffRoad | None
     """What the map marks off the road surface; None when the road's edges are not looked for."""
+    memory: HazardMemory | None = None
+    """The stream's memory with this map fused in, where the job asked for it."""
 
 
 @dataclass(frozen=True)
@@ -235,8 +248,14 @@ class DeviceEngine:
         ]
         off_road, road = self._off_road(job)
         fused = fuse_risk_map(hazards, height, width, job.weights, device=self.device, off_road=off_road)
+        cost = fused.cost.cpu().numpy()
+        memory = None
+        if job.memory is not None:
+            assert job.intrinsics is not None  # the route asks for them with the extrinsics
+            T_cw = np.asarray(job.memory.extrinsics.matrix)
+            memory = remember(job.memory.previous, cost, job.intrinsics.matrix(), T_cw)
         return RiskmapOutcome(
-            cost=fused.cost.cpu().numpy(),
+            cost=cost,
             max_cost=fused.max_cost,
             hazards=fused.hazards,
             depth_status=[estimate.status for estimate in estimates],
@@ -245,4 +264,5 @@ class DeviceEngine:
             if depth is None or depth.geometry is None
             else standing_obstacles(depth.geometry, [(segment.label, segment.mask) for segment in segments]),
             road=road,
+            memory=memory,
         )

@@ -41,6 +41,8 @@ class Settings(BaseSettings):
     speed_bucket_mps: float = Field(2.0, gt=0.0)
     lean_bucket_rad: float = Field(0.1, gt=0.0)
     riskmap_ttl_s: float = Field(600.0, gt=0.0)
+    memory_ttl_s: float = Field(30.0, gt=0.0)
+    """A stream's hazard memory is forgotten this long after its last frame (service/core/hazard_memory.py)."""
     reason_wait_ms: float = Field(30.0, ge=0.0, le=10_000.0)
     """The longest /riskmap waits for the reasoner on a scene it has no answer for; the call goes on in the
     background and later maps use it. Small: a control step must not wait for a VLM."""

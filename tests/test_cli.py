@@ -116,6 +116,21 @@ def test_a_count_below_one_is_one_line(capsys, prog, command, option):
     assert line == f"{prog}: error: argument {option}: must be >= 1, got 0 (see {prog} --help)"
 
 
+@pytest.mark.parametrize("methods", ["full,ghost", ","])
+def test_unknown_benchmark_methods_are_one_line(capsys, methods):
+    line = _one_line_error(capsys, ["eval", "--benchmark", "--methods", methods])
+    assert line.startswith(
+        "aras eval: error: argument --methods: methods are a comma list of dwa, no-vlm, full, oracle"
+    )
+
+
+def test_the_parser_spells_the_simulator_methods():
+    from clients.sim.loop import ALL_METHODS
+    from service.cli import _METHODS
+
+    assert tuple(ALL_METHODS) == _METHODS
+
+
 @pytest.mark.parametrize(
     "command",
     [
@@ -151,3 +166,17 @@ def test_eval_drives_a_job_per_core_by_default_but_sim_one_trial_at_a_time():
 
     assert _parser().parse_args(["eval"]).jobs == min(os.cpu_count() or 1, 4)
     assert _parser().parse_args(["sim", "--scenario", "any.json"]).jobs == 1
+
+
+def test_bench_reasoner_reports_both_services_and_the_slow_ones_waits(capsys, monkeypatch):
+    monkeypatch.delenv("ARAS_REASON_WAIT_MS", raising=False)  # the service's default wait, not the suite's
+    assert main(["bench", "reasoner", "--delay", "2", "--requests", "12"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["requests"] == 12 and report["reasoner_delay_s"] == 2.0
+    for side in ("embedded", "slow_vlm"):
+        assert 0 < report[side]["p50_ms"] <= report[side]["p99_ms"]
+    assert report["p99_ratio"] == round(report["slow_vlm"]["p99_ms"] / report["embedded"]["p99_ms"], 3)
+    reasoner = report["slow_vlm_reasoner"]
+    assert reasoner["background_started"] >= 1
+    # ARAS_REASON_WAIT_MS = 30: however loaded the host, no /riskmap waited anywhere near the VLM's 2 s.
+    assert reasoner["longest_wait_within_s"] <= 1.0

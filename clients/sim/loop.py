@@ -15,6 +15,7 @@ import json
 import math
 import re
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
@@ -85,6 +86,9 @@ class LoopSettings:
     latency: LatencyMode = field(default_factory=LatencyMode)
     """How the service's time is charged to the bike (clients/sim/latency.py): measured round trips by default;
     ``none``: the world waits for every answer."""
+    memory: bool = True
+    """Send each frame's camera pose with its /riskmap, so the trial's stream keeps a hazard memory on the ground
+    (service/core/hazard_memory.py) that /plan reads where the frame has no view."""
 
 
 class Environment(Protocol):
@@ -194,12 +198,20 @@ def _number(value: float) -> str:
 
 
 def riskmap_fields(
-    frame: Frame, state: BikeState, mode: str, scene_id: str, with_png: bool = False, stream: str | None = None
+    frame: Frame,
+    state: BikeState,
+    mode: str,
+    scene_id: str,
+    with_png: bool = False,
+    stream: str | None = None,
+    remember: bool = False,
 ) -> dict[str, str]:
     """The /riskmap form fields for a frame taken in ``state``; the map is used by its id only, so the answer
     carries no PNG of it unless ``with_png`` (for a look at what it shows). ``stream`` names the bike's camera
-    stream (a trial), whose latest reasoning stands in while a new scene's is pending."""
+    stream (a trial), whose latest reasoning stands in while a new scene's is pending; with ``remember`` the
+    frame's camera pose goes too, and the stream keeps a hazard memory."""
     k = frame.intrinsics
+    pose = np.asarray(frame.camera.extrinsics.matrix).tolist()
     return {
         "speed": _number(max(state.v, 0.0)),
         "lean": _number(state.lean),
@@ -208,6 +220,7 @@ def riskmap_fields(
         "png": "true" if with_png else "false",
         **{name: _number(getattr(k, name)) for name in ("fx", "fy", "cx", "cy")},
         **({} if stream is None else {"stream_id": stream_id(stream)}),
+        **({"extrinsics": json.dumps(pose)} if remember and stream is not None else {}),
     }
 
 
@@ -328,6 +341,9 @@ class ClosedLoop:
         """``on_step`` is called after every /plan (its time counts in the trial's wall time)."""
         self.settings = settings
         self.on_step = on_step
+        # Streams are this loop's own: a trial driven again (another method, another run against one service)
+        # must not start with the hazards an earlier one remembered.
+        self._stream_tag = uuid.uuid4().hex[:8]
         # A step's /riskmap and /plan are both in flight at once (the map of this frame while the plan of this
         # step), so each has a connection of its own.
         self._maps = ServiceConnection(base_url, headers=settings.credentials.headers())
@@ -351,10 +367,12 @@ class ClosedLoop:
         hazards: Sequence[Hazard],
         with_png: bool,
     ) -> Pending:
-        """The frame's /riskmap: its scene is the trial's ``scene_s``-long stretch at ``t``, its stream the trial."""
+        """The frame's /riskmap: its scene is the trial's ``scene_s``-long stretch at ``t``, its stream the trial
+        (driven with this method, by this loop)."""
         mode = "no-vlm" if method == "no-vlm" else "full"
         scene_id = f"{scene_prefix}-{int(t // self.settings.scene_s)}"
-        fields = riskmap_fields(frame, state, mode, scene_id, with_png, stream=scene_prefix)
+        stream = f"{scene_prefix}-{method}-{self._stream_tag}"
+        fields = riskmap_fields(frame, state, mode, scene_id, with_png, stream, self.settings.memory)
         if method == "oracle":  # the one place a method is given ground truth, and why it is only a bound
             extra_fields, extra_files = oracle_request(frame, hazards)
             fields, uploads = fields | extra_fields, uploads | extra_files

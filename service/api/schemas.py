@@ -141,6 +141,18 @@ class RoadSurfaceUsed(ResponseModel):
     off_road_cost: float
 
 
+class MemoryUsed(ResponseModel):
+    """The stream's hazard memory this map was fused into (service/core/hazard_memory.py); /plan with this
+    riskmap_id reads it beside the frame's map, so hazards that left the view are still planned around."""
+
+    stream_id: str
+    frames: int = Field(description="Frames fused into it, this one included.")
+    origin_x: float = Field(description="World x of the grid's first cell, metres.")
+    origin_y: float
+    resolution_m: float
+    size_m: float = Field(description="The grid's side: it is centred on the camera and axis-aligned in the world.")
+
+
 class RiskmapResponse(ResponseModel):
     riskmap_id: str
     width: int
@@ -156,6 +168,7 @@ class RiskmapResponse(ResponseModel):
     obstacles: list[StandingFootprint]
     road: RoadSurfaceUsed | None = Field(description="null when ARAS_ROAD_SURFACE=none: the road is not looked for.")
     reason: ReasonUsed
+    memory: MemoryUsed | None = Field(description="null without stream_id and extrinsics: no memory is kept.")
     latency_ms: float
 
 

@@ -7,20 +7,21 @@ import json
 import re
 import struct
 import uuid
-import zlib
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+import service.cache.sparse as sparse
+from service.cache.hazard_memories import deserialize_memory, serialize_memory
 from service.cache.stores import Store
+from service.core.hazard_memory import HazardMemory
 from service.core.standing import StandingObstacle
 from service.observability import Metrics, cache_counters
 
 _ID = re.compile(r"[0-9a-f]{32}")
 _HEADER_LENGTH = struct.Struct(">I")
-_FORMAT = 1
-_COST_DTYPE = np.dtype("<f4")  # explicit byte order: records are shared by replicas through Redis
+_FORMAT = 2
 
 
 @dataclass(frozen=True)
@@ -34,32 +35,31 @@ class StoredRiskMap:
     """JSON-serialisable details: hazard breakdown, reasoning, intrinsics..."""
     obstacles: tuple[StandingObstacle, ...] = ()
     """Standing hazards in the frame's camera frame, which /plan turns into obstacles."""
+    memory: HazardMemory | None = None
+    """The stream's hazard memory with this frame fused in, which /plan reads beside the frame's map."""
 
 
 def serialize(record: StoredRiskMap) -> bytes:
-    """A length-prefixed JSON header, the cost, then the JPEG as is (already compressed).
-
-    Fused costs are zero off the hazards, so the cost is stored as a bitmask of its nonzero pixels plus their
-    float32 values, zlib level 1: exact, and about 3x faster than compressing the full float32 map (whose
-    ~1 MB of mostly zeros zlib must still scan)."""
+    """A length-prefixed JSON header, the cost (``sparse``: fused costs are zero off the hazards), the hazard
+    memory where there is one, then the JPEG as is (already compressed)."""
     if record.cost.ndim != 2:
         raise ValueError(f"cost must be (H, W), got shape {record.cost.shape}")
-    cost = np.ascontiguousarray(record.cost, dtype=_COST_DTYPE)
-    nonzero = cost.view(np.uint32) != 0  # by bits, so even -0.0 round-trips
-    payload = zlib.compress(np.packbits(nonzero).tobytes() + cost[nonzero].tobytes(), 1)
+    payload = sparse.pack(record.cost)
+    memory = b"" if record.memory is None else serialize_memory(record.memory)
     header = json.dumps(
         {
             "format": _FORMAT,
-            "shape": list(cost.shape),
+            "shape": list(record.cost.shape),
             "max_cost": float(record.max_cost),
             "meta": record.meta,
             "obstacles": [asdict(obstacle) for obstacle in record.obstacles],
             "cost_bytes": len(payload),
+            "memory_bytes": len(memory),
             "image_bytes": len(record.frame_image),
         },
         separators=(",", ":"),
     ).encode()
-    return b"".join((_HEADER_LENGTH.pack(len(header)), header, payload, record.frame_image))
+    return b"".join((_HEADER_LENGTH.pack(len(header)), header, payload, memory, record.frame_image))
 
 
 def deserialize(blob: bytes) -> StoredRiskMap:
@@ -71,20 +71,16 @@ def deserialize(blob: bytes) -> StoredRiskMap:
     if header.get("format") != _FORMAT:
         raise ValueError(f"unknown risk map record format {header.get('format')!r}")
     cost_end = start + header["cost_bytes"]
-    if len(view) != cost_end + header["image_bytes"]:
+    memory_end = cost_end + header["memory_bytes"]
+    if len(view) != memory_end + header["image_bytes"]:
         raise ValueError("truncated risk map record")
-    height, width = header["shape"]
-    payload = zlib.decompress(view[start:cost_end])
-    mask_bytes = (height * width + 7) // 8
-    nonzero = np.unpackbits(np.frombuffer(payload, np.uint8, mask_bytes), count=height * width).view(bool)
-    cost = np.zeros((height, width), dtype=_COST_DTYPE)
-    cost[nonzero.reshape(height, width)] = np.frombuffer(payload, _COST_DTYPE, offset=mask_bytes)
     return StoredRiskMap(
-        cost=cost,
+        cost=sparse.unpack(view[start:cost_end], tuple(header["shape"])),
         max_cost=header["max_cost"],
-        frame_image=view[cost_end:].tobytes(),
+        frame_image=view[memory_end:].tobytes(),
         meta=header["meta"],
         obstacles=tuple(StandingObstacle(**obstacle) for obstacle in header["obstacles"]),
+        memory=deserialize_memory(view[cost_end:memory_end]) if header["memory_bytes"] else None,
     )
 
 
@@ -127,7 +123,10 @@ class RiskMapStore:
         if recent is not None and (recent[0] is blob or recent[0] == blob):
             self._recent.move_to_end(riskmap_id)
             return recent[1]
-        record = deserialize(blob)
+        try:
+            record = deserialize(blob)
+        except ValueError:  # written by another version of the service (a rolling upgrade): gone, as expired
+            return None
         self._remember(riskmap_id, blob, record)
         return record
 

@@ -74,19 +74,56 @@ class GroundGrid:
         rows = max(2, math.ceil((float(across.max()) + margin - low_c) / resolution) + 1)
         origin = (low_a * c - low_c * s, low_a * s + low_c * c)
         grid = cls(np.zeros((rows, cols), dtype=np.float32), origin, heading, resolution)
-        cell_to_pixel = K @ T_cw[:3][:, [0, 1, 3]] @ grid.cell_to_world()  # ground [x, y, 1] -> w·[u, v, 1]
-        warped = cv2.warpPerspective(
-            np.ascontiguousarray(risk_map, dtype=np.float32),
-            cell_to_pixel,
+        return grid.holding(risk_map, K, T_cw)
+
+    def holding(self, risk_map: np.ndarray, K: np.ndarray, T_cw: np.ndarray) -> GroundGrid:
+        """This grid's cells holding the (H, W) image-space map of the camera ``K``, ``T_cw``; cells the image
+        does not see hold zero."""
+        cell_to_pixel = self._cell_to_pixel(K, T_cw)
+        warped = self._warp(np.ascontiguousarray(risk_map, dtype=np.float32), cell_to_pixel, cv2.INTER_LINEAR)
+        # A cell behind the camera projects to a mirrored pixel: its depth w says so, and it holds nothing.
+        warped[self._depths(cell_to_pixel) <= NEAR_PLANE_M] = 0.0
+        return replace(self, cost=warped)
+
+    def seen(self, K: np.ndarray, T_cw: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+        """Which cells the camera's (H, W) image sees: their centres project in front of it, onto the frame."""
+        cell_to_pixel = self._cell_to_pixel(K, T_cw)
+        onto_frame = self._warp(np.ones(image_size, dtype=np.uint8), cell_to_pixel, cv2.INTER_NEAREST)
+        return (onto_frame > 0) & (self._depths(cell_to_pixel) > NEAR_PLANE_M)
+
+    def _warp(self, image: np.ndarray, cell_to_pixel: np.ndarray, interpolation: int) -> np.ndarray:
+        """``image`` read at every cell's pixel; zero off the image."""
+        rows, cols = self.cost.shape
+        flags = interpolation | cv2.WARP_INVERSE_MAP
+        return cv2.warpPerspective(image, cell_to_pixel, (cols, rows), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+
+    def _cell_to_pixel(self, K: np.ndarray, T_cw: np.ndarray) -> np.ndarray:
+        """Cell ``[j, i, 1]`` on the ground (z = 0) to homogeneous pixel ``w·[u, v, 1]``."""
+        return K @ np.asarray(T_cw)[:3][:, [0, 1, 3]] @ self.cell_to_world()
+
+    def _depths(self, cell_to_pixel: np.ndarray) -> np.ndarray:
+        """Each cell's depth ``w`` in front of the camera (rows, cols)."""
+        rows, cols = self.cost.shape
+        return (
+            cell_to_pixel[2, 0] * np.arange(cols)[None, :]
+            + cell_to_pixel[2, 1] * np.arange(rows)[:, None]
+            + cell_to_pixel[2, 2]
+        )
+
+    def maximum(self, other: GroundGrid) -> GroundGrid:
+        """Cell by cell the larger of this grid and ``other`` read where this grid's cells lie (bilinear; zero
+        off ``other``)."""
+        rows, cols = self.cost.shape
+        cell_to_cell = (np.linalg.inv(other.cell_to_world()) @ self.cell_to_world())[:2]
+        read = cv2.warpAffine(
+            np.ascontiguousarray(other.cost, dtype=np.float32),
+            cell_to_cell,
             (cols, rows),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0.0,
         )
-        # A cell behind the camera projects to a mirrored pixel: its depth w says so, and it holds nothing.
-        depth = cell_to_pixel[2, 0] * np.arange(cols)[None, :] + cell_to_pixel[2, 1] * np.arange(rows)[:, None]
-        warped[depth + cell_to_pixel[2, 2] <= NEAR_PLANE_M] = 0.0
-        return cls(warped, origin, heading, resolution)
+        return replace(self, cost=np.maximum(self.cost, read))
 
     def cell_to_world(self) -> np.ndarray:
         """The 3×3 affine map of cell ``[j, i, 1]`` (column, row) to world ``[x, y, 1]``."""

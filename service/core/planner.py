@@ -179,6 +179,9 @@ class PlanRequest:
     is checked with numpy, so building a request does no torch work on the caller's thread."""
     obstacles: Sequence[Obstacle] = ()
     config: PlannerConfig = field(default_factory=PlannerConfig)
+    memory: GroundGrid | None = None
+    """The stream's hazards on the ground in world coordinates (``hazard_memory``), read beside ``risk_map``:
+    each waypoint costs the larger of the two, so a hazard that left the frame's view still counts."""
 
     def __post_init__(self) -> None:
         require_finite("goal.x", self.goal_x)
@@ -189,6 +192,8 @@ class PlanRequest:
             # One reduction instead of an elementwise check: any NaN or infinity makes the sum non-finite.
             if not math.isfinite(float(self.risk_map.sum())):
                 raise InputError("riskmap", "must contain only finite costs")
+        if self.memory is not None and self.risk_map is None:
+            raise InputError("riskmap_id", "a hazard memory is read beside a risk map, never alone")
 
 
 @dataclass(frozen=True)
@@ -392,7 +397,14 @@ class Planner:
             ]
         ).to(torch.float32)
         body = planned_body_points(self.bike, requests[0].config)
-        return sample_body_risk(maps.unsqueeze(1), homography, rollouts.x, rollouts.y, rollouts.yaw, body)
+        risk = sample_body_risk(maps.unsqueeze(1), homography, rollouts.x, rollouts.y, rollouts.yaw, body)
+        if requests[0].memory is None:  # the layout groups requests with a memory apart from those without
+            return risk
+        memories = [r.memory for r in requests if r.memory is not None]
+        grids = torch.stack([torch.from_numpy(m.cost) for m in memories]).to(self.device, torch.float32)
+        to_grid = torch.stack([_world_to_sample(m) for m in memories]).to(self.device, torch.float32)
+        remembered = sample_body_risk(grids.unsqueeze(1), to_grid, rollouts.x, rollouts.y, rollouts.yaw, body)
+        return torch.maximum(risk, remembered)
 
     def _grid_pays(self, config: PlannerConfig, rollouts: Rollouts) -> bool:
         """Whether the ground grid is cheaper than sampling every body point, for ``footprint="auto"``: its
@@ -424,6 +436,8 @@ class Planner:
             cost = risk_map.detach().cpu().numpy() if isinstance(risk_map, torch.Tensor) else np.asarray(risk_map)
             K, T_cw = request.intrinsics.matrix(), np.asarray(request.extrinsics.matrix)
             grid = GroundGrid.covering(cost, K, T_cw, x, y, request.state.yaw, margin)
+            if request.memory is not None:
+                grid = grid.maximum(request.memory)
             inflated = grid.inflated(footprint, *heading_bins(yaw)).to(self.device)
             risks.append(inflated.sample(x, y, yaw))
         return torch.stack(risks)
@@ -502,10 +516,19 @@ def planned_body_points(bike: BikeParams, config: PlannerConfig) -> list[BodyPoi
     )
 
 
+def _world_to_sample(grid: GroundGrid) -> torch.Tensor:
+    """World ground ``[x, y, 1]`` to a grid's grid_sample coordinates (align_corners=True), for
+    ``sample_body_risk``: an affine map, so its depth is 1 everywhere and nothing is behind a camera."""
+    rows, cols = grid.cost.shape
+    to_sample = np.array([[2.0 / (cols - 1), 0.0, -1.0], [0.0, 2.0 / (rows - 1), -1.0], [0.0, 0.0, 1.0]])
+    return torch.from_numpy(to_sample @ np.linalg.inv(grid.cell_to_world()))
+
+
 def _layout(request: PlanRequest) -> tuple[object, ...]:
-    """Requests with equal layouts can share tensors: same steps and dt, sample counts and map size."""
+    """Requests with equal layouts can share tensors: same steps and dt, sample counts, map and memory size."""
     config = request.config
     map_shape = None if request.risk_map is None else tuple(request.risk_map.shape)
+    memory_shape = None if request.memory is None else request.memory.cost.shape
     return (
         config.steps,
         config.dt,
@@ -517,4 +540,5 @@ def _layout(request: PlanRequest) -> tuple[object, ...]:
         config.margin_m,
         config.steer_pulse_s,
         map_shape,
+        memory_shape,
     )

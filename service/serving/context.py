@@ -10,6 +10,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from service.backends.base import ReasonedHazard, RemoteReasoner
+from service.cache.hazard_memories import HazardMemoryStore
 from service.cache.riskmaps import RiskMapStore
 from service.cache.scene_cache import SceneCache
 from service.cache.stores import Store
@@ -64,6 +65,8 @@ class Services:
     store: Store
     scenes: SceneCache
     riskmaps: RiskMapStore
+    memories: HazardMemoryStore
+    """Each stream's hazards on the ground (service/core/hazard_memory.py)."""
     reasoner_model: str
     prompt_version: str
     segmenter_name: str

@@ -36,14 +36,15 @@ async def plan(
     config: PlannerConfig,
     deadline: Deadline,
 ) -> PlanResult:
-    risk_map = None
+    risk_map = memory = None
     obstacles = tuple(obstacles)
     if riskmap_id is not None:
         stored = await services.riskmaps.get(riskmap_id)
         if stored is None:
             raise RiskMapNotFoundError(riskmap_id)
         risk_map = stored.cost
+        memory = None if stored.memory is None else stored.memory.grid
         # Standing hazards the map's frame saw, placed in the world through that frame's camera (the one given).
         obstacles += tuple(Obstacle(*standing.in_world(extrinsics)) for standing in stored.obstacles)
-    request = PlanRequest(state, goal[0], goal[1], intrinsics, extrinsics, risk_map, obstacles, config)
+    request = PlanRequest(state, goal[0], goal[1], intrinsics, extrinsics, risk_map, obstacles, config, memory)
     return await services.pool.submit("plan", request, deadline.remaining())

@@ -10,9 +10,9 @@ import numpy as np
 
 from service.backends.base import ReasonedHazard, Segment
 from service.cache.riskmaps import StoredRiskMap
-from service.core.camera import Intrinsics
+from service.core.camera import Extrinsics, Intrinsics
 from service.core.fusion import FusionWeights
-from service.engine import LabelledRisk, RiskmapJob, RiskmapOutcome
+from service.engine import LabelledRisk, MemoryUpdate, RiskmapJob, RiskmapOutcome
 from service.serving.context import Deadline, Services
 
 Mode = Literal["full", "no-vlm"]
@@ -43,6 +43,7 @@ class RiskmapAnswer:
     outcome: RiskmapOutcome
     reason: ReasonSummary
     mode: Mode
+    stream_id: str | None = None
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,8 @@ class RiskmapInput:
     """The client's own masks, one per given hazard in its order: the segmenter is skipped."""
     stream_id: str | None = None
     """The client's stream (one bike's camera): its latest reasoning stands in while a scene's is pending."""
+    extrinsics: Extrinsics | None = None
+    """The frame's camera pose: with ``stream_id`` and the intrinsics, the map is fused into the stream's memory."""
 
 
 def _vocabulary(why: str) -> list[ReasonedHazard]:
@@ -96,6 +99,9 @@ async def _hazards_to_map(services: Services, request: RiskmapInput) -> ReasonSu
 
 async def build_riskmap(services: Services, request: RiskmapInput, deadline: Deadline) -> RiskmapAnswer:
     summary = await _hazards_to_map(services, request)
+    memory = None
+    if request.stream_id is not None and request.extrinsics is not None:
+        memory = MemoryUpdate(await services.memories.get(request.stream_id), request.extrinsics)
     job = RiskmapJob(
         frame=request.frame,
         hazards=[LabelledRisk(h.label, h.risk) for h in summary.hazards],
@@ -105,6 +111,7 @@ async def build_riskmap(services: Services, request: RiskmapInput, deadline: Dea
         # Hazards given in the request are exactly what the client asked to map; a reasoner's are a floor.
         also_look_for=DEFAULT_VOCABULARY if summary.source in ("reasoner", "stream") else (),
         segments=request.segments,
+        memory=memory,
     )
     outcome: RiskmapOutcome = await services.pool.submit("riskmap", job, deadline.remaining())
     meta = {
@@ -114,7 +121,15 @@ async def build_riskmap(services: Services, request: RiskmapInput, deadline: Dea
     }
     # The upload itself is the frame the colour view draws on: it is a JPEG or PNG already.
     stored = StoredRiskMap(
-        outcome.cost, outcome.max_cost, frame_image=request.image, meta=meta, obstacles=tuple(outcome.obstacles)
+        outcome.cost,
+        outcome.max_cost,
+        frame_image=request.image,
+        meta=meta,
+        obstacles=tuple(outcome.obstacles),
+        memory=outcome.memory,
     )
+    if outcome.memory is not None:
+        assert request.stream_id is not None  # a memory is fused only for a stream
+        await services.memories.put(request.stream_id, outcome.memory)
     riskmap_id = await services.riskmaps.put(stored)
-    return RiskmapAnswer(riskmap_id, outcome, summary, request.mode)
+    return RiskmapAnswer(riskmap_id, outcome, summary, request.mode, request.stream_id)

@@ -16,14 +16,19 @@ from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import httpx
+import numpy as np
 import pytest
 from fastapi import FastAPI, Request, Response
 
 from service.bench.served import metric_sample
 from service.bench.vlm_stub import MODEL, Stub, answer, stub_app
+from service.core.camera import CameraMount, extrinsics_from_mount
 from service.server import free_port, serving_in_thread
+from service.synthetic import road_frame, road_scene
 from tests.service.conftest import RedisServer, Sample, running_redis
+from tests.service.test_hazard_memory_api import PAST_THE_POTHOLE_X
 
 POTHOLE = answer({"hazards": [{"label": "pothole", "reasoning": "in my lane", "risk": 0.9}], "summary": "a pothole"})
 GATE_TIMEOUT_S = 30.0
@@ -268,3 +273,25 @@ def test_a_redis_outage_degrades_to_memory_visibly_and_recovery_is_picked_up(
         assert a.post("/reason", **form(sample, "after-outage")).json()["cached"] is False
         assert b.post("/reason", **form(sample, "after-outage")).json()["cached"] is True
     assert len(vlm.stub.bodies) == 3  # A and B during the outage, A after it
+
+
+def test_a_stream_memory_is_shared_by_replicas_on_one_redis(cluster: Cluster, vlm: GatedVlm, sample: Sample) -> None:
+    vlm.stub.script.append(POTHOLE)
+    past = PAST_THE_POTHOLE_X
+    pose = {
+        x: json.dumps(np.asarray(extrinsics_from_mount(CameraMount(), x, 0.0, 0.0).matrix).tolist()) for x in (0, past)
+    }
+    fields = {"speed": "8", "png": "false", "stream_id": "shared-bike", **sample.intrinsics}
+    empty = cv2.imencode(".jpg", road_frame(road_scene([])))[1].tobytes()
+    with httpx.Client(base_url=cluster.a.url, timeout=30) as a, httpx.Client(base_url=cluster.b.url, timeout=30) as b:
+        seen_on_a = a.post("/riskmap", files=form(sample, "mem-1")["files"], data=fields | {"extrinsics": pose[0]})
+        assert seen_on_a.status_code == 200 and seen_on_a.json()["memory"]["frames"] == 1
+        later = {"files": {"image": ("frame.jpg", empty, "image/jpeg")}}
+        on_b = b.post("/riskmap", **later, data=fields | {"extrinsics": pose[past]}).json()
+        assert on_b["memory"]["frames"] == 2  # B fused into what A remembered
+        forgetful = b.post("/riskmap", **later, data={k: v for k, v in fields.items() if k != "stream_id"}).json()
+        body = plan_body(sample, on_b["riskmap_id"]) | {"extrinsics": json.loads(pose[past])}
+        body["state"] = body["state"] | {"x": past}
+        remembered = a.post("/plan", json=body).json()["terms"]["risk"]
+        blind = a.post("/plan", json=body | {"riskmap_id": forgetful["riskmap_id"]}).json()["terms"]["risk"]
+        assert remembered > blind + 0.05

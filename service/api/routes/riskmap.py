@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import time
 from dataclasses import asdict
 from typing import Annotated, Literal
@@ -21,6 +22,7 @@ from service.api.schemas import (
     Hazard,
     HazardFactors,
     HazardIn,
+    MemoryUsed,
     ReasonUsed,
     RiskmapResponse,
     RoadSurfaceUsed,
@@ -29,7 +31,8 @@ from service.api.schemas import (
 )
 from service.backends import road_surface
 from service.backends.base import ReasonedHazard, Segment
-from service.core.camera import Intrinsics
+from service.core.camera import Extrinsics, Intrinsics
+from service.core.hazard_memory import MEMORY_HALF_SIZE_M
 from service.imaging import (
     DEPTH_ENCODING,
     SEGMENTS_ENCODING,
@@ -59,6 +62,7 @@ FIELDS = frozenset(
         "mode",
         "png",
         "segments",
+        "extrinsics",
     }
 )
 MAX_HAZARDS = 32
@@ -102,6 +106,16 @@ StreamId = Annotated[
         pattern=r"^[A-Za-z0-9._:-]+$",
         description="One camera's stream (a bike): while a new scene's reasoning is pending, the stream's latest "
         "stands in for it.",
+    ),
+]
+
+ExtrinsicsField = Annotated[
+    str | None,
+    Form(
+        max_length=2048,
+        description="The frame's camera pose: T_cw, the 4×4 world→camera rigid transform as /plan takes it, a JSON "
+        "list of rows. With stream_id and the intrinsics, the map is fused into the stream's hazard memory on the "
+        "ground, which /plan with this riskmap_id reads where the frame has no view.",
     ),
 ]
 
@@ -170,6 +184,26 @@ def _intrinsics(fx: float | None, fy: float | None, cx: float | None, cy: float 
     return Intrinsics(fx, fy, cx, cy)  # type: ignore[arg-type]
 
 
+def _extrinsics(text: str | None, stream_id: str | None, intrinsics: Intrinsics | None) -> Extrinsics | None:
+    if text is None:
+        return None
+    if stream_id is None:
+        message = "extrinsics feed a stream's hazard memory: give stream_id"
+        raise ApiError(422, "missing_stream_id", message, "stream_id")
+    if intrinsics is None:
+        raise ApiError(422, "missing_intrinsics", "extrinsics need the intrinsics fx, fy, cx, cy", "fx")
+    try:
+        matrix = json.loads(text)
+    except ValueError:
+        message = "extrinsics: not JSON (a list of 4 rows of 4 numbers)"
+        raise ApiError(422, "invalid_extrinsics", message, "extrinsics") from None
+    if not (isinstance(matrix, list) and all(isinstance(row, list) for row in matrix)):
+        raise ApiError(422, "invalid_extrinsics", "extrinsics: must be a list of 4 rows of 4 numbers", "extrinsics")
+    if any(isinstance(value, bool) or not isinstance(value, int | float) for row in matrix for value in row):
+        raise ApiError(422, "invalid_extrinsics", "extrinsics: every entry must be a number", "extrinsics")
+    return Extrinsics(matrix)  # checks shape, finiteness and rigidity, naming the field
+
+
 def _response(answer: RiskmapAnswer, segmenter: str, with_png: bool, started: float) -> RiskmapResponse:
     outcome, summary = answer.outcome, answer.reason
     height, width = outcome.cost.shape
@@ -221,6 +255,16 @@ def _response(answer: RiskmapAnswer, segmenter: str, with_png: bool, started: fl
             hazards=Hazard.listed(summary.hazards),
             unlocalized=outcome.unlocalized,
         ),
+        memory=None
+        if answer.outcome.memory is None or answer.stream_id is None
+        else MemoryUsed(
+            stream_id=answer.stream_id,
+            frames=answer.outcome.memory.frames,
+            origin_x=answer.outcome.memory.grid.origin[0],
+            origin_y=answer.outcome.memory.grid.origin[1],
+            resolution_m=answer.outcome.memory.grid.resolution,
+            size_m=2 * MEMORY_HALF_SIZE_M,
+        ),
         latency_ms=(time.perf_counter() - started) * 1e3,
     )
 
@@ -251,6 +295,7 @@ async def post_riskmap(
     png: PngField = True,
     segments: SegmentsFile = None,
     stream_id: StreamId = None,
+    extrinsics: ExtrinsicsField = None,
 ) -> Response:
     started = time.perf_counter()
     await check_form_fields(request, FIELDS)
@@ -258,6 +303,7 @@ async def post_riskmap(
     data = await image.read()
     frame = decode_image(data, "image", settings.max_image_pixels)
     intrinsics = _intrinsics(fx, fy, cx, cy)
+    pose = _extrinsics(extrinsics, stream_id, intrinsics)
     depth_map = None
     if depth is not None and settings.depth != "none":
         if intrinsics is None:
@@ -279,7 +325,7 @@ async def post_riskmap(
             decode_segments(await segments.read(), "segments", settings.max_image_pixels), parsed, frame.shape
         )
     request_input = RiskmapInput(
-        data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode, masks, stream_id
+        data, frame, speed, lean, scene_id, depth_map, intrinsics, given, mode, masks, stream_id, pose
     )
     answer = await build_riskmap(services, request_input, deadline)
     if "image/png" in request.headers.get("accept", ""):
