@@ -1,7 +1,8 @@
 """The reasoning a risk map uses, without ever making the map wait for the reasoner (issue 27).
 
 A VLM takes seconds; a risk map is made every 50 ms. So /riskmap waits for the reasoner at most
-``ARAS_REASON_WAIT_MS``. On a miss it starts one background call (single flight in this process and, through the
+``ARAS_REASON_WAIT_MS`` from the moment the scene's call started: the maps that come while it is still pending
+after that do not wait at all. On a miss it starts one background call (single flight in this process and, through the
 store's lock, across replicas) and maps meanwhile with the freshest answer it has: this scene's, else the stream's
 latest (``stream_id``), else the known vocabulary without a contextual term. Answers are kept per scene in any ride
 state, with the state they were given in and when: the risk is carried to the current state and fades with age
@@ -46,7 +47,8 @@ class AsyncReasoning:
         self.retry_s = retry_s
         self.fading = fading
         self.clock = clock
-        self._tasks: dict[str, asyncio.Task[Recalled | None]] = {}
+        self._tasks: dict[str, tuple[asyncio.Task[Recalled | None], float]] = {}
+        """key → the call in flight, and when it started (time.monotonic)"""
 
     async def context(
         self,
@@ -71,12 +73,17 @@ class AsyncReasoning:
         if kept is not None:
             return self._recalled("reasoner", Recalled.decode(kept), speed, lean, key, cached=True, pending=False)
         failed = await services.store.get("reason-failed:" + key) is not None
-        task = None if failed else self._start(services, key, frame, speed, lean, stream_id)
+        call = None if failed else self._start(services, key, frame, speed, lean, stream_id)
+        task = None
         started = time.perf_counter()
         answer = None
-        if task is not None:
+        if call is not None:
+            task, call_started = call
+            # The wait is the call's, not each map's: a map of a scene whose call has been pending longer than
+            # wait_s already knows the answer is not coming soon.
+            left_s = self.wait_s - (time.monotonic() - call_started)
             # Shielded: the wait ending (or this request being cancelled) must not cancel the call.
-            done, _ = await asyncio.wait([asyncio.shield(task)], timeout=self.wait_s)
+            done, _ = await asyncio.wait([asyncio.shield(task)], timeout=max(left_s, 0.0))
             answer = task.result() if done and not task.cancelled() else None
         services.metrics.reason_wait_seconds.observe(time.perf_counter() - started)
         if answer is not None:
@@ -112,19 +119,20 @@ class AsyncReasoning:
 
     def _start(
         self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
-    ) -> asyncio.Task[Recalled | None] | None:
-        """The background call for ``key``: the one in flight, a new one, or None when too many are."""
-        task = self._tasks.get(key)
-        if task is not None:
-            return task
+    ) -> tuple[asyncio.Task[Recalled | None], float] | None:
+        """The background call for ``key`` and when it started: the one in flight, a new one, or None when too
+        many are."""
+        call = self._tasks.get(key)
+        if call is not None:
+            return call
         if len(self._tasks) >= MAX_BACKGROUND:
             services.metrics.reason_background.labels(outcome="refused").inc()
             return None
         services.metrics.reason_background.labels(outcome="started").inc()
         task = asyncio.create_task(self._background(services, key, frame, speed, lean, stream_id))
-        self._tasks[key] = task
+        self._tasks[key] = (task, time.monotonic())
         task.add_done_callback(lambda _: self._tasks.pop(key, None))
-        return task
+        return self._tasks[key]
 
     async def _background(
         self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
@@ -160,6 +168,7 @@ class AsyncReasoning:
 
     async def close(self) -> None:
         """Cancel the calls still in flight (the service is stopping)."""
-        for task in list(self._tasks.values()):
+        tasks = [task for task, _ in self._tasks.values()]
+        for task in tasks:
             task.cancel()
-        await asyncio.gather(*self._tasks.values(), return_exceptions=True)
+        await asyncio.gather(*tasks, return_exceptions=True)

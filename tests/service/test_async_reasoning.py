@@ -153,3 +153,23 @@ def test_a_bad_stream_id_is_a_422_naming_it(service, sample: Sample, stream_id: 
     files = {"image": ("frame.jpg", sample.jpeg, "image/jpeg")}
     response = client.post("/riskmap", files=files, data={"speed": "8", "stream_id": stream_id})
     assert response.status_code == 422 and response.json()["error"]["field"] == "stream_id"
+
+
+def test_only_the_maps_within_the_wait_of_a_calls_start_wait_for_it(stub: Stub, sample: Sample):
+    """ARAS_REASON_WAIT_MS is the call's: the map that started it waits that long; a map of the same scene once
+    it has passed does not wait again."""
+    settings = Settings(
+        reasoner="openai", openai_base_url=stub.url, openai_model=MODEL, reason_wait_ms=1000.0, devices="cpu"
+    )
+    gate = threading.Event()
+    stub.script.append(answer(POTHOLE, gate=gate))
+    with serving_in_thread(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+        try:
+            assert _map(client, sample, "scene-wait")["reason"]["pending"] is True  # waited its 1 s in full
+            assert _map(client, sample, "scene-wait")["reason"]["pending"] is True
+            metrics = client.get("/metrics").text
+        finally:
+            gate.set()
+    assert metric_sample(metrics, "aras_reason_wait_seconds_count") == 2
+    # Bounds, not timings: the first wait ran out its second; the other did not wait for it (well under 0.5 s).
+    assert metric_sample(metrics, "aras_reason_wait_seconds_bucket", le="0.5") == 1
