@@ -1,7 +1,10 @@
 """The planner's cost terms: one small critic each, composed with a weight by the planner (as Nav2 MPPI does).
 
 Every critic scores all rollouts at once and returns ``ψ (B, R)``; some also rule rollouts infeasible.
-The paper's three are goal, speed and risk; lean and obstacles are ours (the plain DWA baseline uses obstacles).
+The paper's three are goal, speed and risk; lean and obstacles are ours (the plain DWA baseline uses obstacles),
+and so is the corridor: where a request follows one (``service/core/corridor.py``), the corridor critic's distance
+to its centreline takes the place of the goal critic's pull, which is then zero; without a risk map there is no
+corridor, and plain DWA is the paper's.
 
 A critic carries its name and its default weight β, and ``DEFAULT_CRITICS`` is the one registry: the planner's
 ``CostWeights``, the request's ``planner.weights`` and the answer's ``cost`` and ``terms`` are all derived from it.
@@ -43,6 +46,11 @@ class RolloutBatch:
     """(B, 1) the steering rate the rider is applying now; NaN where the request does not say."""
     steer_rate_limit: torch.Tensor
     """(B, 1) the largest steering rate at the start speed."""
+    corridor: torch.Tensor | None = None
+    """(B, P, 2) world x, y of each request's corridor centreline (shorter ones repeat their last point), or None
+    where no request of the batch follows one."""
+    follows_corridor: torch.Tensor | None = None
+    """(B, 1) whether the request follows its corridor (the others' rows of ``corridor`` are padding)."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +71,8 @@ class Critic(Protocol):
 
 
 class GoalCritic:
-    """ψ_goal: Euclidean distance from the rollout's final position to the goal (m)."""
+    """ψ_goal: Euclidean distance from the rollout's final position to the goal (m); zero for a request that
+    follows a corridor, whose critic then pulls instead."""
 
     name = "goal"
     default_weight = 1.0
@@ -71,7 +80,10 @@ class GoalCritic:
     def evaluate(self, batch: RolloutBatch) -> Score:
         dx = batch.rollouts.x[:, -1] - batch.goal[:, 0:1]
         dy = batch.rollouts.y[:, -1] - batch.goal[:, 1:2]
-        return Score(torch.hypot(dx, dy))
+        distance = torch.hypot(dx, dy)
+        if batch.follows_corridor is None:
+            return Score(distance)
+        return Score(distance.masked_fill(batch.follows_corridor, 0.0))
 
 
 class SpeedCritic:
@@ -153,6 +165,36 @@ class ContinuityCritic:
         return Score(torch.nan_to_num(change, nan=0.0))
 
 
+class CorridorCritic:
+    """ψ_corridor: the mean distance of the rollout's waypoints from the corridor's centreline (m); zero for a
+    request that follows none.
+
+    It replaces the goal's pull where a corridor was chosen: the goal lies on the route's line, the corridor is the
+    way to it past the hazards the search saw over a longer horizon than the rollouts'."""
+
+    name = "corridor"
+    # Heavier than the goal's pull (one distance at the end): this is a mean over every waypoint, and a rollout
+    # that cuts a corner of the corridor by a metre for a third of its length costs only a third of a metre.
+    default_weight = 2.0
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        rollouts = batch.rollouts
+        if batch.corridor is None or batch.follows_corridor is None:
+            return Score(torch.zeros_like(rollouts.x[:, -1]))
+        # One segment at a time: memory stays one (B, S, R) tensor however long the centreline.
+        nearest = torch.full_like(rollouts.x, float("inf"))
+        for index in range(batch.corridor.shape[1] - 1):
+            start = batch.corridor[:, index, None, None, :]  # (B, 1, 1, 2)
+            along = batch.corridor[:, index + 1, None, None, :] - start
+            dx, dy = rollouts.x - start[..., 0], rollouts.y - start[..., 1]
+            length_sq = (along[..., 0] ** 2 + along[..., 1] ** 2).clamp_min(1e-12)
+            t = ((dx * along[..., 0] + dy * along[..., 1]) / length_sq).clamp_(0.0, 1.0)
+            gap = (dx - t * along[..., 0]) ** 2 + (dy - t * along[..., 1]) ** 2
+            nearest = torch.minimum(nearest, gap)
+        distance = nearest.sqrt_().mean(dim=1)
+        return Score(distance.masked_fill(~batch.follows_corridor, 0.0))
+
+
 DEFAULT_CRITICS: tuple[Critic, ...] = (
     GoalCritic(),
     SpeedCritic(),
@@ -160,6 +202,7 @@ DEFAULT_CRITICS: tuple[Critic, ...] = (
     LeanCritic(),
     ObstacleCritic(),
     ContinuityCritic(),
+    CorridorCritic(),
 )
 
 

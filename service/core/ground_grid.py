@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.core.camera import NEAR_PLANE_M
+from service.core.camera import NEAR_PLANE_M, Extrinsics, Intrinsics
 
 DEFAULT_RESOLUTION_M = 0.1
 DEFAULT_HEADING_BIN_RAD = math.radians(5.0)
@@ -41,6 +41,11 @@ class Footprint:
     """``(reach, weight)``: risk up to ``reach`` metres beyond either side counts ``weight`` (reaches rising,
     weights falling), along the body's whole length."""
 
+    @property
+    def reach(self) -> float:
+        """How far from the reference point the footprint and its bands reach, at most, at any heading."""
+        return max(self.front, self.rear) + self.half_width + max((reach for reach, _ in self.bands), default=0.0)
+
 
 @dataclass(frozen=True)
 class GroundGrid:
@@ -56,17 +61,24 @@ class GroundGrid:
     @classmethod
     def covering(
         cls,
-        risk_map: np.ndarray,
-        K: np.ndarray,
-        T_cw: np.ndarray,
+        risk_map: torch.Tensor | np.ndarray,
+        intrinsics: Intrinsics,
+        extrinsics: Extrinsics,
         x: torch.Tensor,
         y: torch.Tensor,
         heading: float,
         margin: float,
         resolution: float = DEFAULT_RESOLUTION_M,
     ) -> GroundGrid:
-        """The (H, W) image-space map of the camera ``K``, ``T_cw`` on a grid along ``heading`` that covers the
-        world points ``x, y`` and ``margin`` metres round them."""
+        """The (H, W) image-space map of the camera ``intrinsics``, ``extrinsics`` on a grid along ``heading`` that
+        covers the world points ``x, y`` and ``margin`` metres round them.
+
+        The one cost source the planner reads on the ground, before inflation: the DWA's footprint grid and the
+        corridor search both start here, so a world-frame hazard memory can be max-combined into this grid once
+        for both."""
+        if isinstance(risk_map, torch.Tensor):
+            risk_map = risk_map.detach().cpu().numpy()
+        K, T_cw = intrinsics.matrix(), np.asarray(extrinsics.matrix)
         c, s = math.cos(heading), math.sin(heading)
         along, across = x * c + y * s, y * c - x * s
         low_a, low_c = float(along.min()) - margin, float(across.min()) - margin

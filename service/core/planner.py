@@ -17,6 +17,17 @@ import numpy as np
 import torch
 
 from service.core.camera import Extrinsics, Intrinsics
+from service.core.corridor import (
+    STATION_M,
+    Choice,
+    Lattice,
+    LatticeCosts,
+    ReferenceLine,
+    choose,
+    lattice_grid,
+    moves,
+    search,
+)
 from service.core.critics import DEFAULT_CRITICS, CostWeights, Critic, RolloutBatch, Score
 from service.core.dynamics import BikeParams, Rollouts, simulate
 from service.core.errors import InputError, require_finite, require_finite_fields
@@ -67,6 +78,12 @@ GRID_CELL_COST = 0.35
 """What inflating one grid cell for one heading bin costs, in exact body-point samples: measured here (one
 thread), a 441-rollout plan at 10 m/s samples 132 k body points in about 3 ms, and building and reading its grid,
 92 k cells × 7 bins, takes about 8 ms."""
+
+MAX_ROUTE_POINTS = 512
+"""Most points of a request's route: 2 m apart, 1 km of road."""
+CORRIDOR_SPACING = 2
+"""The DWA's corridor critic reads every second station of the centreline (2 m chords of a smooth lateral
+profile: centimetres off it), only as far as the rollouts reach."""
 
 MAX_STEPS = 200
 MAX_SAMPLES = 3_000_000
@@ -179,10 +196,24 @@ class PlanRequest:
     is checked with numpy, so building a request does no torch work on the caller's thread."""
     obstacles: Sequence[Obstacle] = ()
     config: PlannerConfig = field(default_factory=PlannerConfig)
+    route: Sequence[tuple[float, float]] | None = None
+    """World x, y in order: the road's centre line or the rider's intended line ahead, the reference the corridor's
+    offsets are measured from; None = the straight line from the bike towards the goal (``corridor``)."""
+    committed: np.ndarray | None = None
+    """(P, 2) the centreline of the corridor this request's stream follows, if any: it is kept unless a clearly
+    better one is found or it became infeasible (``corridor.choose``)."""
 
     def __post_init__(self) -> None:
         require_finite("goal.x", self.goal_x)
         require_finite("goal.y", self.goal_y)
+        if self.route is not None:
+            if not 2 <= len(self.route) <= MAX_ROUTE_POINTS:
+                raise InputError("route", f"must have 2 to {MAX_ROUTE_POINTS} points, got {len(self.route)}")
+            for index, (x, y) in enumerate(self.route):
+                require_finite(f"route.{index}.x", x)
+                require_finite(f"route.{index}.y", y)
+        if self.committed is not None and (self.committed.ndim != 2 or self.committed.shape[1] != 2):
+            raise InputError("committed", f"must be a (P, 2) centreline, got {list(self.committed.shape)}")
         if self.risk_map is not None:
             if self.risk_map.ndim != 2 or min(self.risk_map.shape) < 2:
                 raise InputError("riskmap", f"must be an (H, W) map of at least 2x2, got {list(self.risk_map.shape)}")
@@ -214,6 +245,9 @@ class PlanResult:
     feasible_rollouts: int
     rollouts: int
     message: str
+    corridor: Choice | None = None
+    """The corridor the plan follows, and why that one; None without a risk map (plain DWA) or where standing
+    obstacles close every way (the goal's pull then steers, as without a corridor)."""
 
 
 class Planner:
@@ -226,9 +260,12 @@ class Planner:
         critics: Sequence[Critic] = DEFAULT_CRITICS,
         chunk: int | None = None,
         footprint: FootprintMode = "auto",
+        corridors: bool = True,
     ) -> None:
         """``chunk``: most requests planned in one vectorized call (default: ``CPU_CHUNK`` on a CPU, all of them
-        on a GPU). ``footprint``: how the risk under the body is read (``FootprintMode``)."""
+        on a GPU). ``footprint``: how the risk under the body is read (``FootprintMode``). ``corridors``: whether
+        requests with a risk map search and follow a corridor (``service/core/corridor.py``); False is the DWA
+        alone, as before it, for comparisons."""
         self.bike = bike
         self.device = torch.device(device)
         self.critics = tuple(critics)
@@ -236,6 +273,7 @@ class Planner:
         if footprint not in get_args(FootprintMode):
             raise InputError("footprint", f"must be one of {get_args(FootprintMode)}, got {footprint!r}")
         self.footprint = footprint
+        self.corridors = corridors
 
     def plan(self, request: PlanRequest) -> PlanResult:
         return self.plan_batch([request])[0]
@@ -269,7 +307,8 @@ class Planner:
             self._start_lean(requests, start),
             config.steer_pulse_s or None,
         )
-        batch = self._batch(requests, start, rollouts, steer_rate)
+        choices = [self._corridor(r) for r in requests]
+        batch = self._batch(requests, start, rollouts, steer_rate, choices)
         weights = [
             torch.tensor([getattr(r.config.weights, c.name) for r in requests], dtype=dtype, device=device)
             for c in self.critics
@@ -285,7 +324,21 @@ class Planner:
         any_feasible = sampled.any(dim=1)
         fallback = torch.full_like(best, total.shape[1] - 1)
         chosen = torch.where(any_feasible, best, fallback)
-        return self._results(requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen)
+        return self._results(requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen, choices)
+
+    def _corridor(self, request: PlanRequest) -> Choice | None:
+        """The corridor search over the request's risk map (none without one: plain DWA stays the paper's)."""
+        if request.risk_map is None or not self.corridors:
+            return None
+        state = request.state
+        reference = ReferenceLine.of(request.route, (state.x, state.y), (request.goal_x, request.goal_y), state.yaw)
+        lattice = Lattice.around(reference, state.x, state.y, state.v)
+        footprint = self._footprint(request.config)
+        grid = lattice_grid(lattice, request.risk_map, request.intrinsics, request.extrinsics, footprint)
+        circles = np.array([[o.x, o.y, o.radius] for o in request.obstacles], dtype=np.float64).reshape(-1, 3)
+        costs = LatticeCosts(lattice, grid, circles, self.bike.width / 2)
+        found = search(costs, moves(lattice, self.bike))
+        return choose(found, costs, request.committed)
 
     def _start(self, requests: Sequence[PlanRequest]) -> torch.Tensor:
         states = [[r.state.x, r.state.y, r.state.yaw, r.state.v, r.state.steer] for r in requests]
@@ -342,7 +395,12 @@ class Planner:
         return torch.where(torch.isnan(given), model, given)
 
     def _batch(
-        self, requests: Sequence[PlanRequest], start: torch.Tensor, rollouts: Rollouts, steer_rate: torch.Tensor
+        self,
+        requests: Sequence[PlanRequest],
+        start: torch.Tensor,
+        rollouts: Rollouts,
+        steer_rate: torch.Tensor,
+        choices: Sequence[Choice | None],
     ) -> RolloutBatch:
         dtype, device = torch.float32, self.device
         waypoint_risk = None
@@ -374,7 +432,28 @@ class Planner:
                 device=device,
             ),
             steer_rate_limit=self.bike.steer_rate_limit(start[:, 3:4]),
+            **self._corridor_tensors(choices, start, rollouts),
         )
+
+    def _corridor_tensors(
+        self, choices: Sequence[Choice | None], start: torch.Tensor, rollouts: Rollouts
+    ) -> dict[str, torch.Tensor]:
+        """The corridor critic's inputs: each centreline as far as the rollouts reach (``CORRIDOR_SPACING``)."""
+        if all(choice is None for choice in choices):
+            return {}
+        reach = torch.hypot(rollouts.x - start[:, 0, None, None], rollouts.y - start[:, 1, None, None])
+        reach = reach.amax(dim=(1, 2)).tolist()
+        lines = []
+        for choice, far in zip(choices, reach):
+            points = np.zeros((2, 2)) if choice is None else choice.corridor.points
+            count = min(len(points), math.ceil(far / STATION_M) + 2)
+            lines.append(np.concatenate((points[: count - 1 : CORRIDOR_SPACING], points[count - 1 : count])))
+        longest = max(len(line) for line in lines)
+        padded = [np.concatenate((line, np.repeat(line[-1:], longest - len(line), axis=0))) for line in lines]
+        return {
+            "corridor": torch.tensor(np.stack(padded), dtype=torch.float32, device=self.device),
+            "follows_corridor": torch.tensor([[c is not None] for c in choices], device=self.device),
+        }
 
     def _exact_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
         """The reference: every body point projected into the image and sampled, at every waypoint."""
@@ -410,9 +489,7 @@ class Planner:
 
     def _grid_margin(self, config: PlannerConfig) -> float:
         """How far past the waypoints the grid reaches: as far as the footprint and its margin do, and more."""
-        footprint = self._footprint(config)
-        widest = footprint.half_width + max((reach for reach, _ in footprint.bands), default=0.0)
-        return max(footprint.front, footprint.rear) + widest + 0.5
+        return self._footprint(config).reach + 0.5
 
     def _grid_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
         """One read a waypoint: each map warped onto the ground where its rollouts go, inflated by the body."""
@@ -420,10 +497,9 @@ class Planner:
         risks = []
         for b, request in enumerate(requests):
             x, y, yaw = rollouts.x[b], rollouts.y[b], rollouts.yaw[b]
-            risk_map = request.risk_map
-            cost = risk_map.detach().cpu().numpy() if isinstance(risk_map, torch.Tensor) else np.asarray(risk_map)
-            K, T_cw = request.intrinsics.matrix(), np.asarray(request.extrinsics.matrix)
-            grid = GroundGrid.covering(cost, K, T_cw, x, y, request.state.yaw, margin)
+            grid = GroundGrid.covering(
+                request.risk_map, request.intrinsics, request.extrinsics, x, y, request.state.yaw, margin
+            )
             inflated = grid.inflated(footprint, *heading_bins(yaw)).to(self.device)
             risks.append(inflated.sample(x, y, yaw))
         return torch.stack(risks)
@@ -439,6 +515,7 @@ class Planner:
         total: torch.Tensor,
         sampled_feasible: torch.Tensor,
         chosen: torch.Tensor,
+        choices: Sequence[Choice | None],
     ) -> list[PlanResult]:
         rows = torch.arange(len(requests), device=chosen.device)
         path_names = ("x", "y", "yaw", "speed", "steer", "lean")
@@ -457,7 +534,7 @@ class Planner:
         )
         names = [critic.name for critic in self.critics]
         results = []
-        for b, request in enumerate(requests):
+        for b, (request, choice) in enumerate(zip(requests, choices)):
             feasible_count = int(feasible_c[b])
             terms = dict(zip(names, terms_c[b].tolist()))
             cost = {"total": float(total_c[b])}
@@ -478,6 +555,7 @@ class Planner:
                         if feasible_count
                         else "no feasible rollout: braking straight"
                     ),
+                    corridor=choice,
                 )
             )
         return results

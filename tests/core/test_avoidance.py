@@ -85,8 +85,10 @@ def test_the_body_length_catches_a_pothole_that_falls_between_waypoints():
 
 
 def test_a_swerve_once_begun_is_kept_when_both_ways_round_cost_the_same():
+    # The DWA's own continuity; with a corridor, commitment across a stream's requests keeps the side
+    # (tests/core/test_corridor.py).
     pothole = Pothole(x=14.0, y=0.0, semi_x=0.6, semi_y=0.4, depth=0.06)
-    plan = Planner().plan
+    plan = Planner(corridors=False).plan
     assert (
         plan(_request(pothole, steer_rate=0.1)).steer_rate > 0.0 > plan(_request(pothole, steer_rate=-0.1)).steer_rate
     )

@@ -43,7 +43,7 @@ def _exact(rollouts, extrinsics, points) -> torch.Tensor:
 
 def _grid(rollouts, extrinsics, footprint: Footprint, heading: float) -> torch.Tensor:
     x, y, yaw = rollouts.x[0], rollouts.y[0], rollouts.yaw[0]
-    grid = GroundGrid.covering(RISK.numpy(), INTRINSICS.matrix(), extrinsics.matrix, x, y, heading, 3.5)
+    grid = GroundGrid.covering(RISK, INTRINSICS, extrinsics, x, y, heading, 3.5)
     return grid.inflated(footprint, *heading_bins(yaw)).sample(x, y, yaw)
 
 
@@ -102,7 +102,7 @@ def test_cells_behind_the_camera_hold_nothing():
     extrinsics = _camera(0.0, 0.0, 0.0)
     ones = np.ones((HEIGHT, WIDTH), dtype=np.float32)
     x, y = torch.tensor([-20.0, 30.0]), torch.tensor([-5.0, 5.0])
-    grid = GroundGrid.covering(ones, INTRINSICS.matrix(), extrinsics.matrix, x, y, 0.0, 0.0)
+    grid = GroundGrid.covering(ones, INTRINSICS, extrinsics, x, y, 0.0, 0.0)
     centres = grid.cell_to_world() @ np.array([[0.0, grid.cost.shape[1] - 1.0], [grid.cost.shape[0] // 2] * 2, [1, 1]])
     assert centres[0].tolist() == pytest.approx([-20.0, 30.0])
     behind, ahead = grid.cost[grid.cost.shape[0] // 2, [0, -1]]

@@ -14,7 +14,7 @@ SCENE = road_scene([BLOB])
 HEIGHT, WIDTH = SCENE.depth.shape
 STATE = BikeState(x=0.0, y=0.0, yaw=0.0, v=10.0, steer=0.0)
 PLANNER = Planner()
-EXACT = Planner(footprint="exact")
+EXACT = Planner(footprint="exact", corridors=False)  # the DWA alone: what the reference loop scores
 """Samples every body point in the image, as the per-rollout reference loop does."""
 
 

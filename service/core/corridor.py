@@ -1,0 +1,358 @@
+"""The corridor search run before the DWA: which way through the hazards, over a longer horizon than its 3 s.
+
+A Frenet lattice (Werling et al., 2010; Apollo's lattice planner): stations every ``STATION_M`` along a reference
+line, out to ``HORIZON_S`` at the bike's speed (clamped to ``HORIZON_M``), and lateral offsets from it every
+``OFFSET_STEP_M`` within ``±OFFSET_RANGE_M``. The bike holds an offset, or moves to another by a quintic lateral
+profile (no lateral slope or curvature at either end) whose length keeps it within the lean limit (lateral
+acceleration ``g·tan φ_max``, the reference line's own bend counted) and the lean-rate limit at its speed. Dynamic
+programming over the stations finds the cheapest path from the bike's offset to the horizon. A station costs the
+risk under the whole footprint and its margin there, read from one footprint-inflated ground grid per request
+(``GroundGrid.covering``; the road's edge is in the risk map as off-road cost), plus a small price per metre of
+distance from the reference line; a move costs a small price per metre of lateral change; a station within
+reach of a standing obstacle is infeasible.
+
+A lattice rather than a long-horizon sampler (MPPI): the way through may be one gap two metres aside and ten
+metres on, which random samples find by luck and not the same way twice. The lattice looks at every offset, costs a
+few numpy passes, and prices any path the same way from one request to the next, which commitment needs
+(``choose``).
+
+The reference line is the request's route (world points in order: the road's centre line or the rider's intended
+line ahead), or without one the straight line from the bike towards the goal; offsets are > 0 to its left. The
+bike's speed is held over the horizon: slowing only widens what it can do. Moves start and end laterally at rest,
+so the bike's own lateral motion at the start is not counted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from service.core.camera import Extrinsics, Intrinsics
+from service.core.dynamics import GRAVITY, BikeParams
+from service.core.ground_grid import Footprint, GroundGrid, InflatedGrid, heading_bins
+
+HORIZON_S = 6.0
+HORIZON_M = (40.0, 80.0)
+"""The horizon's length at the bike's speed, within these bounds: far enough to see a gap while the bike can still
+move into it, near enough that the camera's map still says something there."""
+STATION_M = 1.0
+"""Shorter than the inflated footprint's length (the body's 2 m), so no hazard falls between two stations."""
+OFFSET_STEP_M = 0.25
+OFFSET_RANGE_M = 6.0
+"""Each side of the reference line: a two-lane road and its shoulders round a route in either lane."""
+MAX_SHIFT_M = 4.0
+"""The largest lateral change of one move; larger ones are several moves."""
+GRID_RESOLUTION_M = 0.1
+"""Coarser than the DWA's grid: the lattice's own steps are 0.25 m and 1 m."""
+REFERENCE_COST = 0.02
+"""Per metre of offset per metre along (risk units × m): riding off the asphalt (1.0) costs 50 times more than riding
+1 m off the line, and a pothole scoring 1.5 over the 3 m of its inflated footprint (4.5) more than riding 2 m off it
+for 100 m, so the corridor keeps to the line, leaves it for a hazard, and comes back after."""
+CHANGE_COST = 0.1
+"""Per metre of lateral change: of two equal ways the one with less swerving."""
+OBSTACLE_CLEARANCE_M = 0.2
+"""Beyond the body's half-width: how close the centreline may pass a standing obstacle's circle."""
+SWITCH_RATIO = 0.8
+SWITCH_MARGIN = 1.0
+"""A new corridor replaces the committed one when it costs less than ``SWITCH_RATIO`` × the old one's cost minus
+``SWITCH_MARGIN`` (risk units × m, about a pothole's 0.7 m under the body), or the old one became infeasible."""
+_QUINTIC_PEAK_CURVATURE = 10.0 / math.sqrt(3.0)
+"""max |y''| of the unit quintic ``10τ³ − 15τ⁴ + 6τ⁵``: a move of Δy over L bends at most this × Δy / L²."""
+_QUINTIC_PEAK_CHANGE = 60.0
+"""max |y'''| of the unit quintic (at its ends): its curvature changes at most this × Δy / L³ per metre."""
+
+Reason = Literal["none", "kept", "new", "old infeasible"]
+
+
+class ReferenceLine:
+    """A polyline the offsets are measured from, extended straight past both ends; > 0 is to its left."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        steps = np.diff(points, axis=0)
+        keep = np.concatenate(([True], np.hypot(*steps.T) > 1e-6))  # repeated points have no direction
+        self.points = points[keep]
+        segments = np.diff(self.points, axis=0)
+        self.lengths = np.concatenate(([0.0], np.cumsum(np.hypot(*segments.T))))
+        directions = np.unwrap(np.arctan2(segments[:, 1], segments[:, 0]))
+        # A vertex's heading is its two segments' mean, so offsets bend smoothly round it.
+        self.vertex_yaw = np.concatenate(([directions[0]], (directions[:-1] + directions[1:]) / 2, [directions[-1]]))
+
+    @classmethod
+    def of(
+        cls,
+        route: Sequence[tuple[float, float]] | None,
+        start: tuple[float, float],
+        goal: tuple[float, float],
+        yaw: float,
+    ) -> ReferenceLine:
+        """The route; without one the line from ``start`` towards ``goal`` (along ``yaw`` when they coincide)."""
+        if route is not None:
+            points = np.asarray(route, dtype=np.float64)
+            if np.hypot(*np.ptp(points, axis=0)) > 1e-6:
+                return cls(points)
+        ahead = np.subtract(goal, start)
+        if np.hypot(*ahead) < 1e-6:
+            ahead = np.array([math.cos(yaw), math.sin(yaw)])
+        return cls(np.array([start, np.add(start, ahead)], dtype=np.float64))
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World x, y and heading at arc lengths ``s``, straight on past the ends."""
+        yaw = np.interp(s, self.lengths, self.vertex_yaw)
+        x = np.interp(s, self.lengths, self.points[:, 0])
+        y = np.interp(s, self.lengths, self.points[:, 1])
+        for end, index in ((s < 0.0, 0), (s > self.lengths[-1], -1)):
+            past = s[end] - self.lengths[index]
+            x[end] = self.points[index, 0] + past * math.cos(self.vertex_yaw[index])
+            y[end] = self.points[index, 1] + past * math.sin(self.vertex_yaw[index])
+        return x, y, yaw
+
+    def to_world(self, s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x, y, yaw = self.pose(s)
+        return x - d * np.sin(yaw), y + d * np.cos(yaw), yaw
+
+    def project(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length and signed offset of world points: the nearest point on the line (its ends extended)."""
+        a, b = self.points[:-1], self.points[1:]
+        direction = b - a
+        length_sq = np.maximum((direction**2).sum(axis=1), 1e-12)
+        relative = np.stack((x, y), axis=-1)[:, None, :] - a[None]  # (P, segments, 2)
+        t = (relative * direction).sum(axis=-1) / length_sq
+        low = np.zeros_like(length_sq)
+        high = np.ones_like(length_sq)
+        low[0], high[-1] = -np.inf, np.inf
+        t = np.clip(t, low, high)
+        gap = relative - t[..., None] * direction
+        nearest = np.argmin((gap**2).sum(axis=-1), axis=1)
+        rows = np.arange(len(nearest))
+        lengths = np.sqrt(length_sq)
+        s = self.lengths[nearest] + t[rows, nearest] * lengths[nearest]
+        cross = direction[nearest, 0] * relative[rows, nearest, 1] - direction[nearest, 1] * relative[rows, nearest, 0]
+        return s, cross / lengths[nearest]
+
+
+@dataclass(frozen=True)
+class Lattice:
+    reference: ReferenceLine
+    stations: np.ndarray
+    """(N,) arc lengths, the first the bike's own."""
+    offsets: np.ndarray
+    """(A,) lateral offsets from the reference line."""
+    start_offset: float
+    """The bike's offset (its reference point), which the first station holds."""
+    speed: float
+
+    @classmethod
+    def around(cls, reference: ReferenceLine, x: float, y: float, speed: float) -> Lattice:
+        s, d = reference.project(np.array([x]), np.array([y]))
+        speed = max(speed, 1.0)
+        length = float(np.clip(HORIZON_S * speed, *HORIZON_M))
+        stations = float(s[0]) + np.arange(0.0, length + STATION_M / 2, STATION_M)
+        offsets = np.arange(-OFFSET_RANGE_M, OFFSET_RANGE_M + OFFSET_STEP_M / 2, OFFSET_STEP_M)
+        return cls(reference, stations, offsets, float(d[0]), speed)
+
+    def nodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World x, y and heading of every node, (N, A) each."""
+        s, d = np.meshgrid(self.stations, self.offsets, indexing="ij")
+        return self.reference.to_world(s, d)
+
+
+@dataclass(frozen=True)
+class Move:
+    cells: int
+    """Lateral offset cells moved (signed); 0 holds the offset for one station."""
+    path: np.ndarray
+    """Cells off the start at each station of the move after the first: its last is ``cells``."""
+
+
+def moves(lattice: Lattice, bike: BikeParams) -> list[Move]:
+    """Holding, and every quintic lateral move up to ``MAX_SHIFT_M`` within the lean and lean-rate limits at the
+    lattice's speed: a move of Δy over L needs ``5.77·Δy / L² ≤ κ_max`` and ``60·Δy / L³ ≤ dκ/ds_max``, with
+    ``κ_max = g·tan φ_max / v² − |κ_reference|`` and ``dκ/ds_max = g·φ̇_max / v³`` (the lean φ ≈ v²κ/g near upright,
+    so φ̇ = v³/g · dκ/ds). Where the reference's own bend takes all the lean there is, the bike holds its offset."""
+    held = [Move(0, np.zeros(1, dtype=np.int64))]
+    _, _, yaw = lattice.reference.pose(lattice.stations)
+    bend = float(np.abs(np.diff(yaw)).max(initial=0.0)) / STATION_M
+    v = lattice.speed
+    max_curvature = GRAVITY * math.tan(bike.max_lean) / v**2 - bend
+    max_change = GRAVITY * bike.max_lean_rate / v**3
+    if max_curvature <= 0.0:
+        return held
+    result = list(held)
+    for cells in range(1, round(MAX_SHIFT_M / OFFSET_STEP_M) + 1):
+        shift = cells * OFFSET_STEP_M
+        length = max(
+            math.sqrt(_QUINTIC_PEAK_CURVATURE * shift / max_curvature),
+            (_QUINTIC_PEAK_CHANGE * shift / max_change) ** (1.0 / 3.0),
+        )
+        steps = math.ceil(length / STATION_M - 1e-9)
+        tau = np.arange(1, steps + 1) / steps
+        profile = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        for sign in (1, -1):
+            result.append(Move(sign * cells, np.rint(profile * sign * cells).astype(np.int64)))
+    return result
+
+
+def lattice_grid(
+    lattice: Lattice,
+    risk_map: torch.Tensor | np.ndarray,
+    intrinsics: Intrinsics,
+    extrinsics: Extrinsics,
+    footprint: Footprint,
+) -> InflatedGrid:
+    """The request's one ground grid over the lattice, inflated by the body's footprint and margin."""
+    x, y, yaw = lattice.nodes()
+    x, y = torch.from_numpy(x), torch.from_numpy(y)
+    grid = GroundGrid.covering(
+        risk_map, intrinsics, extrinsics, x, y, float(yaw[0, 0]), footprint.reach, GRID_RESOLUTION_M
+    )
+    return grid.inflated(footprint, *heading_bins(torch.from_numpy(yaw)))
+
+
+@dataclass(frozen=True, eq=False)
+class Corridor:
+    """A chosen way through: its centreline from the bike's station to the horizon, and what it costs."""
+
+    points: np.ndarray
+    """(N, 2) world x, y at the lattice's stations."""
+    offsets: np.ndarray
+    """(N,) from the reference line at the stations."""
+    cost: float
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, Corridor)
+            and np.array_equal(self.points, other.points)
+            and np.array_equal(self.offsets, other.offsets)
+            and self.cost == other.cost
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # mutable arrays inside
+
+
+class LatticeCosts:
+    """What a path on the lattice costs: one grid read per station, whatever its offsets (module docstring)."""
+
+    def __init__(self, lattice: Lattice, grid: InflatedGrid, obstacles: np.ndarray, half_width: float) -> None:
+        """``obstacles`` (O, 3): circles ``x, y, radius``."""
+        self.lattice, self.grid, self.obstacles, self.half_width = lattice, grid, obstacles, half_width
+        s, d = np.meshgrid(lattice.stations, lattice.offsets, indexing="ij")
+        self.nodes = self._station_costs(s, d)
+
+    def _station_costs(self, s: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The cost of being at ``(s, d)`` for one station's length: risk and distance from the line, or inf."""
+        x, y, yaw = self.lattice.reference.to_world(s, d)
+        risk = self.grid.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw))).numpy()
+        cost = (risk + REFERENCE_COST * np.abs(d)) * STATION_M
+        for ox, oy, radius in self.obstacles:
+            cost[np.hypot(x - ox, y - oy) < radius + self.half_width + OBSTACLE_CLEARANCE_M] = np.inf
+        return cost
+
+    def path_cost(self, offsets: np.ndarray) -> float:
+        """The cost of a path with ``offsets`` at the lattice's stations, from the bike's own offset; inf where it
+        reaches a standing obstacle. The bike's station costs nothing: it is there already."""
+        stations = self.costs_at(offsets)
+        change = np.abs(np.diff(np.concatenate(([self.lattice.start_offset], offsets)))).sum()
+        return float(stations[1:].sum() + CHANGE_COST * change)
+
+    def costs_at(self, offsets: np.ndarray) -> np.ndarray:
+        return self._station_costs(self.lattice.stations, offsets)
+
+    def corridor(self, offsets: np.ndarray) -> Corridor:
+        x, y, _ = self.lattice.reference.to_world(self.lattice.stations, offsets)
+        return Corridor(np.stack((x, y), axis=1), offsets, self.path_cost(offsets))
+
+
+def search(costs: LatticeCosts, move_set: Sequence[Move]) -> Corridor | None:
+    """The cheapest path from the bike's offset to the horizon, by dynamic programming over the stations; None when
+    standing obstacles close every way."""
+    node = costs.nodes
+    count, columns = node.shape
+    lattice = costs.lattice
+    start = int(np.argmin(np.abs(lattice.offsets - lattice.start_offset)))
+    # Each move's cost from every node at once, (moves, N, A): its stations' costs and its lateral change; inf where
+    # it leaves the lattice or runs past the horizon.
+    edges = np.full((len(move_set), count, columns), np.inf)
+    for edge, move in zip(edges, move_set):
+        steps = len(move.path)
+        low, high = max(0, -move.cells), min(columns, columns - move.cells)
+        if steps < count and low < high:
+            total = np.full((count - steps, high - low), CHANGE_COST * abs(move.cells) * OFFSET_STEP_M)
+            for j, cell in enumerate(move.path, start=1):
+                total += node[j : j + count - steps, low + cell : high + cell]
+            edge[: count - steps, low:high] = total
+    # From one station, no two (move, column) pairs reach the same node: a station's moves relax at once.
+    steps = np.array([len(move.path) for move in move_set])
+    shift = np.array([move.cells for move in move_set])
+    target_column = np.arange(columns)[None, :] + shift[:, None]
+    inside = (target_column >= 0) & (target_column < columns)
+    target_column = target_column.clip(0, columns - 1)
+    value = np.full((count, columns), np.inf)
+    value[0, start] = 0.0
+    came_from = np.full((count, columns, 2), -1, dtype=np.int64)  # (move, column) each node was reached from
+    move_index = np.broadcast_to(np.arange(len(move_set))[:, None], target_column.shape)
+    from_column = np.broadcast_to(np.arange(columns)[None, :], target_column.shape)
+    for station in range(count - 1):
+        if not np.isfinite(value[station]).any():
+            continue
+        candidate = value[station][None, :] + edges[:, station]
+        target_station = np.broadcast_to((station + steps).clip(max=count - 1)[:, None], target_column.shape)
+        better = inside & (candidate < value[target_station, target_column])
+        rows, cols = target_station[better], target_column[better]
+        value[rows, cols] = candidate[better]
+        came_from[rows, cols, 0] = move_index[better]
+        came_from[rows, cols, 1] = from_column[better]
+    end = int(np.argmin(value[-1]))
+    if not np.isfinite(value[-1, end]):
+        return None
+    columns_at = np.empty(count, dtype=np.int64)
+    station, column = count - 1, end
+    while station > 0:
+        index, before = came_from[station, column]
+        move = move_set[index]
+        first = station - len(move.path)
+        columns_at[first + 1 : station + 1] = before + move.path
+        station, column = first, int(before)
+    columns_at[0] = start
+    offsets = lattice.offsets[columns_at].astype(np.float64)
+    offsets[0] = lattice.start_offset
+    return costs.corridor(offsets)
+
+
+def carried_over(costs: LatticeCosts, points: np.ndarray) -> np.ndarray | None:
+    """A committed corridor's offsets at this lattice's stations: its centreline projected onto the reference line,
+    its last offset held past its end; None when none of it lies ahead of the bike."""
+    s, d = costs.lattice.reference.project(points[:, 0], points[:, 1])
+    order = np.argsort(s)
+    s, d = s[order], d[order]
+    if s[-1] <= costs.lattice.stations[0]:
+        return None
+    offsets = np.interp(costs.lattice.stations, s, d)
+    offsets[0] = costs.lattice.start_offset
+    return offsets
+
+
+@dataclass(frozen=True)
+class Choice:
+    corridor: Corridor
+    reason: Reason
+    """``none``: nothing was committed; ``kept``: the committed one, still as good; ``new``: a clearly cheaper one;
+    ``old infeasible``: the committed one now runs into a standing obstacle, or lies behind the bike."""
+
+
+def choose(found: Corridor | None, costs: LatticeCosts, committed: np.ndarray | None) -> Choice | None:
+    """The corridor to follow: the committed one (its centreline ``(P, 2)``), priced on this request's map, unless
+    the one found is clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or the old one became infeasible."""
+    if committed is None:
+        return None if found is None else Choice(found, "none")
+    offsets = carried_over(costs, committed)
+    old = None if offsets is None else costs.corridor(offsets)
+    if old is None or not math.isfinite(old.cost):
+        return None if found is None else Choice(found, "old infeasible")
+    if found is not None and found.cost < SWITCH_RATIO * old.cost - SWITCH_MARGIN:
+        return Choice(found, "new")
+    return Choice(old, "kept")
