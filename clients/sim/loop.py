@@ -261,6 +261,11 @@ def sighting(answer: dict[str, Any], frame: Frame, state: BikeState, t: float, h
 
 ROUTE_MIN_LOOKAHEAD_M = 10.0
 """However slow the bike, the route's point /plan steers for on a bend lies at least this far ahead."""
+ROUTE_AHEAD_M = 80.0
+"""How far ahead /plan's ``route`` reaches: the corridor search's longest horizon."""
+ROUTE_SPACING_M = 2.0
+ROUTE_BEHIND_M = 2.0
+"""The route starts a little behind the bike, so that the bike lies along it."""
 
 
 class Route:
@@ -284,6 +289,14 @@ class Route:
         x, y = self.road.to_world(ahead, self.goal_offset)
         return float(x), float(y)
 
+    def ahead(self, state: BikeState) -> list[tuple[float, float]]:
+        """/plan's ``route``: the goal's line along the road (on past the goal, where the road goes on), from just
+        behind the bike to ROUTE_AHEAD_M ahead: the reference the corridor search measures offsets from."""
+        here = float(self.road.arc_length(state.x, state.y))
+        s = np.arange(here - ROUTE_BEHIND_M, here + ROUTE_AHEAD_M + ROUTE_SPACING_M / 2, ROUTE_SPACING_M)
+        x, y = self.road.to_world(s, np.full_like(s, self.goal_offset))
+        return [(float(a), float(b)) for a, b in zip(x, y)]
+
     def ends_trial(self, state: BikeState) -> bool:
         """Whether the trial ends in ``state``: at the goal, or across the road at its distance (GOAL_RADIUS_M)."""
         at_goal = math.hypot(state.x - self.goal[0], state.y - self.goal[1]) <= GOAL_RADIUS_M
@@ -297,9 +310,12 @@ def plan_body(
     riskmap_id: str | None,
     desired_speed: float,
     steer_rate: float | None = None,
+    route: Sequence[tuple[float, float]] | None = None,
+    stream: str | None = None,
 ) -> dict[str, object]:
-    """The /plan JSON for ``state``, with ``camera`` (that of the frame ``riskmap_id`` was made from) and the
-    steering rate the rider is following (the last recommendation), if any."""
+    """The /plan JSON for ``state``, with ``camera`` (that of the frame ``riskmap_id`` was made from), the steering
+    rate the rider is following (the last recommendation), if any, the route ahead (``Route.ahead``) and the name of
+    the bike's stream, whose corridor the service keeps between plans."""
     k = camera.intrinsics
     body: dict[str, object] = {
         "state": {name: float(getattr(state, name)) for name in ("x", "y", "yaw", "steer", "lean")}
@@ -312,6 +328,10 @@ def plan_body(
     }
     if riskmap_id is not None:
         body["riskmap_id"] = riskmap_id
+    if route is not None:
+        body["route"] = [{"x": x, "y": y} for x, y in route]
+    if stream is not None:
+        body["stream_id"] = stream_id(stream)
     return body
 
 
@@ -428,7 +448,8 @@ class ClosedLoop:
                 camera = shown.camera if shown is not None else environment.camera()
                 riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
                 goal = trial.route.steering_goal(state, settings.route_lookahead_s)
-                body = plan_body(state, goal, camera, riskmap_id, trial.desired, steer_rate)
+                route = trial.route.ahead(state)
+                body = plan_body(state, goal, camera, riskmap_id, trial.desired, steer_rate, route, scene_prefix)
                 sent = time.perf_counter()
                 answer = self._plans.post_json("/plan", body)
                 cycle = timeline.charge(t, map_s, latency.round_trip_s(time.perf_counter() - sent))
@@ -494,7 +515,8 @@ class ClosedLoop:
             riskmap_id = None if riskmap is None else str(riskmap["riskmap_id"])
             plan_camera = camera if planned_in is None else planned_in.camera
             goal = trial.route.steering_goal(state, settings.route_lookahead_s)
-            body = plan_body(state, goal, plan_camera, riskmap_id, trial.desired, steer_rate)
+            route = trial.route.ahead(state)
+            body = plan_body(state, goal, plan_camera, riskmap_id, trial.desired, steer_rate, route, scene_prefix)
             planning = self._plans.send_json("/plan", body)
             upcoming = None if applied is None else advance(applied, step + 1)
             answer = planning.result()

@@ -11,9 +11,11 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, create_model
 
 from service.backends.base import ReasonedHazard
 from service.core.critics import DEFAULT_CRITICS
-from service.core.planner import PLANNER_BOUNDS
+from service.core.planner import MAX_ROUTE_POINTS, PLANNER_BOUNDS
 
 MAX_OBSTACLES = 64
+STREAM_ID_PATTERN = r"^[A-Za-z0-9._:-]+$"
+STREAM_ID_MAX_LENGTH = 64
 
 
 class StrictModel(BaseModel):
@@ -188,6 +190,11 @@ class Obstacle(StrictModel):
     radius: FiniteFloat = Field(gt=0.0)
 
 
+class RoutePoint(StrictModel):
+    x: FiniteFloat
+    y: FiniteFloat
+
+
 def _within(name: str):
     bound = PLANNER_BOUNDS[name]
     return Field(None, ge=bound.low, le=bound.high)
@@ -240,7 +247,25 @@ class PlanBody(StrictModel):
     planner: PlannerOverrides | None = None
     trajectory: bool = Field(
         True,
-        description="false: the answer's trajectory is [] (most of its JSON), for a client that acts on (a, δ̇) only.",
+        description="false: the answer's trajectory and corridor points are [] (most of its JSON), for a client that "
+        "acts on (a, δ̇) only.",
+    )
+    route: list[RoutePoint] | None = Field(
+        None,
+        min_length=2,
+        max_length=MAX_ROUTE_POINTS,
+        description="World points in order, from about the bike on: the road's centre line or the rider's intended "
+        "line ahead (a navigation unit's route). With a riskmap_id, the corridor search measures its lateral offsets "
+        "from this line, so the corridor bends with the road; absent, from the straight line from the bike towards "
+        "the goal.",
+    )
+    stream_id: str | None = Field(
+        None,
+        min_length=1,
+        max_length=STREAM_ID_MAX_LENGTH,
+        pattern=STREAM_ID_PATTERN,
+        description="One bike's stream of plans (as /riskmap's): the corridor chosen is kept for the stream's next "
+        "request, which follows it unless a clearly cheaper one appears or it becomes infeasible.",
     )
 
 
@@ -251,6 +276,29 @@ class TrajectoryPoint(ResponseModel):
     v: float
     steer: float
     lean: float
+
+
+class CorridorPoint(ResponseModel):
+    x: float
+    y: float
+
+
+class CorridorUsed(ResponseModel):
+    """The way through that the plan follows (service/core/corridor.py)."""
+
+    points: list[CorridorPoint] = Field(
+        description="Its centreline in the world, 1 m apart along the reference line from the bike's station to the "
+        "horizon; [] where the request said trajectory=false."
+    )
+    cost: float = Field(
+        description="Risk under the footprint along it plus its prices for leaving the line and swerving."
+    )
+    committed: bool = Field(description="Kept for the request's stream_id: its next request compares with it.")
+    reason: Literal["none", "kept", "new", "old infeasible"] = Field(
+        description="none: the stream had no corridor (or no stream_id was given); kept: the stream's corridor, no "
+        "clearly cheaper one found; new: a clearly cheaper one replaces it; old infeasible: the stream's ran into a "
+        "standing obstacle or lay behind the bike."
+    )
 
 
 PlanCost = create_model(
@@ -272,6 +320,11 @@ class PlanResponse(ResponseModel):
     rollouts: int
     message: str
     riskmap_id: str | None
+    corridor: CorridorUsed | None = Field(
+        None,
+        description="null without a riskmap_id (plain DWA) or where standing obstacles close every way (the goal then "
+        "pulls, as in plain DWA).",
+    )
     latency_ms: float
 
 

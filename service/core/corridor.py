@@ -8,8 +8,8 @@ acceleration ``g·tan φ_max``, the reference line's own bend counted) and the l
 programming over the stations finds the cheapest path from the bike's offset to the horizon. A station costs the
 risk under the whole footprint and its margin there, read from one footprint-inflated ground grid per request
 (``GroundGrid.covering``; the road's edge is in the risk map as off-road cost), plus a small price per metre of
-distance from the reference line; a move costs a small price per metre of lateral change; a station within
-reach of a standing obstacle is infeasible.
+distance from the reference line (and, where the horizon reaches the goal, from the goal there); a move costs a
+small price per metre of lateral change; a station within reach of a standing obstacle is infeasible.
 
 A lattice rather than a long-horizon sampler (MPPI): the way through may be one gap two metres aside and ten
 metres on, which random samples find by luck and not the same way twice. The lattice looks at every offset, costs a
@@ -55,6 +55,9 @@ REFERENCE_COST = 0.02
 for 100 m, so the corridor keeps to the line, leaves it for a hazard, and comes back after."""
 CHANGE_COST = 0.1
 """Per metre of lateral change: of two equal ways the one with less swerving."""
+GOAL_COST = 1.0
+"""Per metre off the goal at the goal's station, where the horizon reaches it: the way leads to the goal (as the
+DWA's goal critic pulls), yet a hazard on it (a pothole, 4.5) still weighs more than missing it by a metre."""
 OBSTACLE_CLEARANCE_M = 0.2
 """Beyond the body's half-width: how close the centreline may pass a standing obstacle's circle."""
 SWITCH_RATIO = 0.8
@@ -237,17 +240,32 @@ class Corridor:
 class LatticeCosts:
     """What a path on the lattice costs: one grid read per station, whatever its offsets (module docstring)."""
 
-    def __init__(self, lattice: Lattice, grid: InflatedGrid, obstacles: np.ndarray, half_width: float) -> None:
-        """``obstacles`` (O, 3): circles ``x, y, radius``."""
+    def __init__(
+        self,
+        lattice: Lattice,
+        grid: InflatedGrid,
+        obstacles: np.ndarray,
+        half_width: float,
+        goal: tuple[float, float],
+    ) -> None:
+        """``obstacles`` (O, 3): circles ``x, y, radius``; ``goal``: world x, y (``GOAL_COST``)."""
         self.lattice, self.grid, self.obstacles, self.half_width = lattice, grid, obstacles, half_width
+        goal_s, goal_d = lattice.reference.project(np.array([goal[0]]), np.array([goal[1]]))
+        station = round((float(goal_s[0]) - lattice.stations[0]) / STATION_M)
+        self.goal = (station, float(goal_d[0])) if 0 < station < len(lattice.stations) else None
+        """(station, offset) of the goal where the horizon reaches it."""
         s, d = np.meshgrid(lattice.stations, lattice.offsets, indexing="ij")
         self.nodes = self._station_costs(s, d)
 
     def _station_costs(self, s: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """The cost of being at ``(s, d)`` for one station's length: risk and distance from the line, or inf."""
+        """The cost of being at ``(s, d)`` (stations along the first axis) for one station's length: risk, distance
+        from the line and, at the goal's station, from the goal; inf within reach of a standing obstacle."""
         x, y, yaw = self.lattice.reference.to_world(s, d)
         risk = self.grid.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw))).numpy()
         cost = (risk + REFERENCE_COST * np.abs(d)) * STATION_M
+        if self.goal is not None:
+            station, offset = self.goal
+            cost[station] += GOAL_COST * np.abs(d[station] - offset)
         for ox, oy, radius in self.obstacles:
             cost[np.hypot(x - ox, y - oy) < radius + self.half_width + OBSTACLE_CLEARANCE_M] = np.inf
         return cost

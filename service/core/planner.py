@@ -336,7 +336,7 @@ class Planner:
         footprint = self._footprint(request.config)
         grid = lattice_grid(lattice, request.risk_map, request.intrinsics, request.extrinsics, footprint)
         circles = np.array([[o.x, o.y, o.radius] for o in request.obstacles], dtype=np.float64).reshape(-1, 3)
-        costs = LatticeCosts(lattice, grid, circles, self.bike.width / 2)
+        costs = LatticeCosts(lattice, grid, circles, self.bike.width / 2, (request.goal_x, request.goal_y))
         found = search(costs, moves(lattice, self.bike))
         return choose(found, costs, request.committed)
 

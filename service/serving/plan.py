@@ -1,9 +1,13 @@
-"""/plan: the request turned into the core's PlanRequest, its risk map fetched by id, planned in a batch."""
+"""/plan: the request turned into the core's PlanRequest, its risk map fetched by id, planned in a batch; the
+corridor it follows kept for its stream."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import replace
+
+import numpy as np
 
 from service.core.camera import Extrinsics, Intrinsics
 from service.core.planner import BikeState, Obstacle, PlannerConfig, PlanRequest, PlanResult
@@ -15,6 +19,8 @@ class RiskMapNotFoundError(LookupError):
 
 
 DEFAULT_CONFIG = PlannerConfig()
+CORRIDOR_TTL_S = 5.0
+"""How long a stream's corridor is kept without a plan that follows it: a stream silent for longer starts afresh."""
 
 
 def planner_config(overrides: dict[str, object], weights: dict[str, float]) -> PlannerConfig:
@@ -35,8 +41,13 @@ async def plan(
     obstacles: Sequence[Obstacle],
     config: PlannerConfig,
     deadline: Deadline,
+    route: Sequence[tuple[float, float]] | None = None,
+    stream_id: str | None = None,
 ) -> PlanResult:
+    """``stream_id``: the stream whose corridor (in the store, ``corridor:<stream_id>``) the plan keeps to, and which
+    keeps the corridor it follows for the stream's next request."""
     risk_map = None
+    committed = None
     obstacles = tuple(obstacles)
     if riskmap_id is not None:
         stored = await services.riskmaps.get(riskmap_id)
@@ -45,5 +56,18 @@ async def plan(
         risk_map = stored.cost
         # Standing hazards the map's frame saw, placed in the world through that frame's camera (the one given).
         obstacles += tuple(Obstacle(*standing.in_world(extrinsics)) for standing in stored.obstacles)
-    request = PlanRequest(state, goal[0], goal[1], intrinsics, extrinsics, risk_map, obstacles, config)
-    return await services.pool.submit("plan", request, deadline.remaining())
+        if stream_id is not None:
+            kept = await services.store.get(_corridor_key(stream_id))
+            committed = None if kept is None else np.asarray(json.loads(kept), dtype=np.float64).reshape(-1, 2)
+    request = PlanRequest(
+        state, goal[0], goal[1], intrinsics, extrinsics, risk_map, obstacles, config, route, committed
+    )
+    result = await services.pool.submit("plan", request, deadline.remaining())
+    if stream_id is not None and result.corridor is not None:
+        points = np.round(result.corridor.corridor.points, 3).tolist()
+        await services.store.set(_corridor_key(stream_id), json.dumps(points).encode(), CORRIDOR_TTL_S)
+    return result
+
+
+def _corridor_key(stream_id: str) -> str:
+    return "corridor:" + stream_id

@@ -36,7 +36,9 @@ def _wall(x: float, gaps: tuple[float, ...], width: float = 5.6) -> list[Pothole
     ]
 
 
-def _plan(potholes: list[Pothole], speed: float = 8.0, **request: object) -> PlanResult:
+def _plan(
+    potholes: list[Pothole], speed: float = 8.0, goal: tuple[float, float] = (60.0, 0.0), **request: object
+) -> PlanResult:
     scene = road_scene(potholes)
     risk = np.zeros(scene.depth.shape, dtype=np.float32)
     for mask in scene.masks:
@@ -44,8 +46,8 @@ def _plan(potholes: list[Pothole], speed: float = 8.0, **request: object) -> Pla
     return PLANNER.plan(
         PlanRequest(
             state=BikeState(x=0.0, y=0.0, yaw=0.0, v=speed, steer=0.0),
-            goal_x=60.0,
-            goal_y=0.0,
+            goal_x=goal[0],
+            goal_y=goal[1],
             intrinsics=scene.intrinsics,
             extrinsics=scene.extrinsics,
             risk_map=risk,
@@ -120,7 +122,7 @@ def test_on_a_bend_the_corridor_follows_the_route():
     radius = 60.0  # a left bend from the bike's position: the route is its centre line
     angles = np.linspace(0.0, 1.2, 40)
     route = [(radius * math.sin(a), radius * (1.0 - math.cos(a))) for a in angles]
-    result = _plan([], route=route)
+    result = _plan([], route=route, goal=route[30])
     points = result.corridor.corridor.points
     from_centre = np.hypot(points[:, 0], points[:, 1] - radius)
     assert np.abs(from_centre - radius).max() < 0.3
@@ -142,6 +144,11 @@ def test_of_two_equal_gaps_the_committed_one_is_kept_and_a_blocked_one_is_left()
     blocked = _plan(_wall(22.0, gaps), committed=other, obstacles=(Obstacle(22.0, -side, 0.3),))
     assert blocked.corridor.reason == "old infeasible"
     assert _offset_at(blocked, 22.0) == pytest.approx(side, abs=IN_GAP_M)
+
+
+def test_the_corridor_leads_to_a_goal_within_its_horizon():
+    result = _plan([], goal=(30.0, 1.5))
+    assert _offset_at(result, 30.0) == pytest.approx(1.5, abs=0.15)
 
 
 def test_a_committed_corridor_into_a_wall_gives_way_to_a_clearly_cheaper_one():

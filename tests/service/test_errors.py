@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import struct
 import zlib
 
@@ -183,6 +184,42 @@ def _cases(sample: Sample) -> list[tuple[str, str, str, dict, int, str | None]]:
             422,
             "obstacles",
         ),
+        (
+            "plan: a route of one point",
+            "POST",
+            "/plan",
+            {"json": _plan(sample, route=[{"x": 0, "y": 0}])},
+            422,
+            "route",
+        ),
+        (
+            "plan: too long a route",
+            "POST",
+            "/plan",
+            {"json": _plan(sample, route=[{"x": 0, "y": 0}] * 513)},
+            422,
+            "route",
+        ),
+        (
+            "plan: a non-finite route point",
+            "POST",
+            "/plan",
+            {
+                "content": json.dumps(_plan(sample, route=[{"x": 0, "y": 0}, {"x": float("inf"), "y": 0}])).encode(),
+                "headers": {"content-type": "application/json"},
+            },
+            422,
+            "route.1.x",
+        ),
+        (
+            "plan: a route point without y",
+            "POST",
+            "/plan",
+            {"json": _plan(sample, route=[{"x": 0}] * 2)},
+            422,
+            "route.0.y",
+        ),
+        ("plan: a bad stream id", "POST", "/plan", {"json": _plan(sample, stream_id="bike 1")}, 422, "stream_id"),
         ("unknown route", "GET", "/nowhere", {}, 404, None),
         ("wrong method", "GET", "/plan", {}, 405, None),
         ("unknown riskmap view", "GET", "/riskmap/" + "a" * 32 + ".png", {}, 404, "riskmap_id"),

@@ -20,12 +20,15 @@ from clients.sim.bike import BikeState
 from clients.sim.evaluate import run_eval, table, write_results
 from clients.sim.latency import LatencyMode
 from clients.sim.loop import (
+    ROUTE_AHEAD_M,
+    ROUTE_BEHIND_M,
     ROUTE_MIN_LOOKAHEAD_M,
     ClosedLoop,
     LoopSettings,
     Route,
     SimEnvironment,
     StepView,
+    plan_body,
     trial_rng,
 )
 from clients.sim.rider import Rider
@@ -97,6 +100,21 @@ def test_on_a_bend_plan_is_given_the_route_a_horizon_ahead_and_on_a_straight_roa
     )  # the goal is within reach
     straight = Road("straight", 100.0)
     assert Route(straight, (75.0, 0.0)).steering_goal(BikeState(5.0, 0.0, 0.0, 10.0, 0.0, 0.0), 3.0) == (75.0, 0.0)
+
+
+def test_plan_is_given_the_goals_line_ahead_as_its_route_and_the_trial_as_its_stream():
+    bend = Road("arc", 120.0, radius_m=60.0)
+    goal = tuple(float(v) for v in bend.to_world(110.0, 0.5))
+    at = tuple(float(v) for v in bend.to_world(20.0, -1.0))
+    state = BikeState(x=at[0], y=at[1], yaw=0.0, v=10.0, steer=0.0, lean=0.0)
+    route = Route(bend, goal).ahead(state)
+    s, offset = bend.to_road(*np.array(route).T)
+    assert s[0] == pytest.approx(20.0 - ROUTE_BEHIND_M) and s[-1] == pytest.approx(20.0 + ROUTE_AHEAD_M)
+    assert np.allclose(offset, 0.5) and np.all(np.diff(s) > 0)  # the goal's line, round the bend
+    scenario = load_scenario(SCENARIOS / "paper-1-small-pothole-in-lane.json")
+    camera = SimEnvironment(scenario.trial(0), trial_rng(scenario, 0)).camera()
+    body = plan_body(state, goal, camera, "map", 10.0, None, route, "sim run/3")
+    assert body["route"][0] == {"x": route[0][0], "y": route[0][1]} and body["stream_id"] == "sim_run_3"
 
 
 def test_plain_dwa_keeps_to_its_lane_through_a_bend():

@@ -9,7 +9,15 @@ from fastapi.responses import Response
 
 from service.api.deps import DeadlineDep, ServicesDep, require_content_type
 from service.api.errors import COMMON_ERRORS, ApiError, error_responses
-from service.api.schemas import PlanBody, PlanCost, PlanResponse, TrajectoryPoint, json_response
+from service.api.schemas import (
+    CorridorPoint,
+    CorridorUsed,
+    PlanBody,
+    PlanCost,
+    PlanResponse,
+    TrajectoryPoint,
+    json_response,
+)
 from service.core.camera import Extrinsics, Intrinsics
 from service.core.planner import BikeState, Obstacle, PlanResult
 from service.serving.plan import RiskMapNotFoundError, plan, planner_config
@@ -40,6 +48,8 @@ async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep
             [Obstacle(**o.model_dump()) for o in body.obstacles],
             planner_config(overrides, weights),
             deadline,
+            None if body.route is None else [(point.x, point.y) for point in body.route],
+            body.stream_id,
         )
     except RiskMapNotFoundError:
         raise ApiError(
@@ -49,11 +59,27 @@ async def post_plan(body: PlanBody, services: ServicesDep, deadline: DeadlineDep
             f"{services.settings.riskmap_ttl_s:g} s); post the frame to /riskmap again",
             "riskmap_id",
         ) from None
-    return json_response(plan_response(result, body.riskmap_id, body.trajectory, (time.perf_counter() - started) * 1e3))
+    latency_ms = (time.perf_counter() - started) * 1e3
+    return json_response(
+        plan_response(result, body.riskmap_id, body.trajectory, latency_ms, body.stream_id is not None)
+    )
 
 
-def plan_response(result: PlanResult, riskmap_id: str | None, trajectory: bool, latency_ms: float) -> PlanResponse:
+def plan_response(
+    result: PlanResult, riskmap_id: str | None, trajectory: bool, latency_ms: float, streamed: bool = False
+) -> PlanResponse:
+    """``trajectory`` False leaves the trajectory and the corridor's points out; ``streamed``: the request named a
+    stream, which keeps the corridor."""
     points = [TrajectoryPoint(x=p.x, y=p.y, yaw=p.yaw, v=p.v, steer=p.steer, lean=p.lean) for p in result.trajectory]
+    corridor = None
+    if result.corridor is not None:
+        line = result.corridor.corridor.points.tolist() if trajectory else []
+        corridor = CorridorUsed(
+            points=[CorridorPoint(x=x, y=y) for x, y in line],
+            cost=result.corridor.corridor.cost,
+            committed=streamed,
+            reason=result.corridor.reason,
+        )
     return PlanResponse(
         a=result.accel,
         delta_dot=result.steer_rate,
@@ -65,5 +91,6 @@ def plan_response(result: PlanResult, riskmap_id: str | None, trajectory: bool, 
         rollouts=result.rollouts,
         message=result.message,
         riskmap_id=riskmap_id,
+        corridor=corridor,
         latency_ms=latency_ms,
     )

@@ -17,6 +17,8 @@ from service.api.deps import DeadlineDep, ServicesDep, check_form_fields, requir
 from service.api.errors import COMMON_ERRORS, ApiError, error_responses
 from service.api.routes.reason import ImageFile, Lean, SceneId, Speed
 from service.api.schemas import (
+    STREAM_ID_MAX_LENGTH,
+    STREAM_ID_PATTERN,
     BoundingBox,
     Hazard,
     HazardFactors,
@@ -98,8 +100,8 @@ StreamId = Annotated[
     str | None,
     Form(
         min_length=1,
-        max_length=64,
-        pattern=r"^[A-Za-z0-9._:-]+$",
+        max_length=STREAM_ID_MAX_LENGTH,
+        pattern=STREAM_ID_PATTERN,
         description="One camera's stream (a bike): while a new scene's reasoning is pending, the stream's latest "
         "stands in for it.",
     ),
