@@ -1,10 +1,11 @@
 """``aras bench planner``: the vectorized planner against a per-rollout Python loop of the same cost.
 
 Every case runs on one 640×360 risk map fused from 8 hazards, 30 steps: the planner as the service runs it
-(``footprint="auto"``), and beside it the same planner always reading the footprint-inflated ground grid once a
-waypoint (``grid``; its build is in every plan's time) and always sampling every body point in the image
-(``exact``, as the reference loop does). Medians over repeated
-runs in one process; on CUDA every run is synchronized.
+(``footprint="auto"``, the corridor searched and tracked), and beside it the DWA alone (no corridor: what the
+corridor search and its critic cost, as a ratio), the same planner always reading the footprint-inflated ground
+grid once a waypoint (``grid``; its build is in every plan's time) and always sampling every body point in the image
+(``exact``, as the reference loop does). Medians over repeated runs in one process; on CUDA every run is
+synchronized.
 """
 
 from __future__ import annotations
@@ -88,6 +89,7 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     extrinsics = extrinsics_from_mount(CameraMount(), 0.0, 0.0, 0.0)
     state = BikeState(x=0.0, y=0.0, yaw=0.0, v=10.0, steer=0.0)
     planner = Planner(device=torch_device)
+    alone = Planner(device=torch_device, corridors=False)  # the DWA without the corridor search and its critic
     gridded = Planner(device=torch_device, footprint="grid")  # one read a waypoint, whatever the case's size
     exact = Planner(device=torch_device, footprint="exact")  # every body point sampled: the footprint before
 
@@ -100,6 +102,7 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     for grid in grids:
         plan_request = request(grid)
         median = _median_ms(lambda plan_request=plan_request: planner.plan(plan_request), repeats, synchronize)
+        alone_ms = _median_ms(lambda plan_request=plan_request: alone.plan(plan_request), repeats, synchronize)
         grid_ms = _median_ms(lambda plan_request=plan_request: gridded.plan(plan_request), repeats, synchronize)
         exact_ms = _median_ms(lambda plan_request=plan_request: exact.plan(plan_request), repeats, synchronize)
         rollouts = plan_request.config.rollouts
@@ -110,6 +113,8 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
                 "steps": steps,
                 "median_ms": median,
                 "us_per_rollout": median * 1e3 / rollouts,
+                "dwa_alone_median_ms": alone_ms,
+                "corridor_ratio": median / alone_ms,
                 "grid_median_ms": grid_ms,
                 "exact_footprint_median_ms": exact_ms,
                 "speedup_vs_exact_footprint": exact_ms / median,

@@ -14,7 +14,8 @@ small price per metre of lateral change; a station within reach of a standing ob
 A lattice rather than a long-horizon sampler (MPPI): the way through may be one gap two metres aside and ten
 metres on, which random samples find by luck and not the same way twice. The lattice looks at every offset, costs a
 few numpy passes, and prices any path the same way from one request to the next, which commitment needs
-(``choose``).
+(``choose``: the committed way is re-planned within a band round it, and kept unless the best of all is clearly
+cheaper).
 
 The reference line is the request's route (world points in order: the road's centre line or the rider's intended
 line ahead), or without one the straight line from the bike towards the goal; offsets are > 0 to its left. The
@@ -45,8 +46,9 @@ STATION_M = 1.0
 OFFSET_STEP_M = 0.25
 OFFSET_RANGE_M = 6.0
 """Each side of the reference line: a two-lane road and its shoulders round a route in either lane."""
-MAX_SHIFT_M = 4.0
-"""The largest lateral change of one move; larger ones are several moves."""
+MOVE_CELLS = (1, 2, 3, 4, 6, 8, 12, 16)
+"""The lateral changes of one move, in offset steps (0.25 m to 4 m): the others are two moves; every one of the 16
+would cost twice the search time for paths a few centimetres shorter."""
 GRID_RESOLUTION_M = 0.1
 """Coarser than the DWA's grid: the lattice's own steps are 0.25 m and 1 m."""
 REFERENCE_COST = 0.02
@@ -62,8 +64,13 @@ OBSTACLE_CLEARANCE_M = 0.2
 """Beyond the body's half-width: how close the centreline may pass a standing obstacle's circle."""
 SWITCH_RATIO = 0.8
 SWITCH_MARGIN = 1.0
-"""A new corridor replaces the committed one when it costs less than ``SWITCH_RATIO`` × the old one's cost minus
-``SWITCH_MARGIN`` (risk units × m, about a pothole's 0.7 m under the body), or the old one became infeasible."""
+"""A new corridor replaces the committed one when it costs less than ``SWITCH_RATIO`` × the committed way's cost
+minus ``SWITCH_MARGIN`` (risk units × m, about a pothole's 0.7 m under the body), or the committed way closed."""
+COMMIT_BAND_M = 0.75
+"""The committed way: paths within this of the committed centreline, as far as it reached. Re-planned within it
+each request (the map moves on, the horizon too), it keeps to the same gap without keeping its every wiggle."""
+_BLOCKED = 1e9
+"""An infeasible station's cost inside the search's running sums."""
 _QUINTIC_PEAK_CURVATURE = 10.0 / math.sqrt(3.0)
 """max |y''| of the unit quintic ``10τ³ − 15τ⁴ + 6τ⁵``: a move of Δy over L bends at most this × Δy / L²."""
 _QUINTIC_PEAK_CHANGE = 60.0
@@ -173,7 +180,7 @@ class Move:
 
 
 def moves(lattice: Lattice, bike: BikeParams) -> list[Move]:
-    """Holding, and every quintic lateral move up to ``MAX_SHIFT_M`` within the lean and lean-rate limits at the
+    """Holding, and the quintic lateral moves of ``MOVE_CELLS`` within the lean and lean-rate limits at the
     lattice's speed: a move of Δy over L needs ``5.77·Δy / L² ≤ κ_max`` and ``60·Δy / L³ ≤ dκ/ds_max``, with
     ``κ_max = g·tan φ_max / v² − |κ_reference|`` and ``dκ/ds_max = g·φ̇_max / v³`` (the lean φ ≈ v²κ/g near upright,
     so φ̇ = v³/g · dκ/ds). Where the reference's own bend takes all the lean there is, the bike holds its offset."""
@@ -186,7 +193,7 @@ def moves(lattice: Lattice, bike: BikeParams) -> list[Move]:
     if max_curvature <= 0.0:
         return held
     result = list(held)
-    for cells in range(1, round(MAX_SHIFT_M / OFFSET_STEP_M) + 1):
+    for cells in MOVE_CELLS:
         shift = cells * OFFSET_STEP_M
         length = max(
             math.sqrt(_QUINTIC_PEAK_CURVATURE * shift / max_curvature),
@@ -273,64 +280,67 @@ class LatticeCosts:
     def path_cost(self, offsets: np.ndarray) -> float:
         """The cost of a path with ``offsets`` at the lattice's stations, from the bike's own offset; inf where it
         reaches a standing obstacle. The bike's station costs nothing: it is there already."""
-        stations = self.costs_at(offsets)
+        stations = self._station_costs(self.lattice.stations, offsets)
         change = np.abs(np.diff(np.concatenate(([self.lattice.start_offset], offsets)))).sum()
         return float(stations[1:].sum() + CHANGE_COST * change)
-
-    def costs_at(self, offsets: np.ndarray) -> np.ndarray:
-        return self._station_costs(self.lattice.stations, offsets)
 
     def corridor(self, offsets: np.ndarray) -> Corridor:
         x, y, _ = self.lattice.reference.to_world(self.lattice.stations, offsets)
         return Corridor(np.stack((x, y), axis=1), offsets, self.path_cost(offsets))
 
 
-def search(costs: LatticeCosts, move_set: Sequence[Move]) -> Corridor | None:
-    """The cheapest path from the bike's offset to the horizon, by dynamic programming over the stations; None when
-    standing obstacles close every way."""
-    node = costs.nodes
+def search(costs: LatticeCosts, move_set: Sequence[Move], within: np.ndarray | None = None) -> Corridor | None:
+    """The cheapest path from the bike's offset to the horizon, by dynamic programming over the stations, through
+    the nodes ``within`` (N, A) allows (all by default); None when standing obstacles close every way."""
+    node = costs.nodes if within is None else np.where(within, costs.nodes, np.inf)
     count, columns = node.shape
     lattice = costs.lattice
     start = int(np.argmin(np.abs(lattice.offsets - lattice.start_offset)))
     # Each move's cost from every node at once, (moves, N, A): its stations' costs and its lateral change; inf where
-    # it leaves the lattice or runs past the horizon.
+    # it leaves the lattice or runs past the horizon. A move's path holds each cell for a run of stations, whose sum
+    # is a difference of running sums down the stations (inf as a large finite cost, so differences stay defined).
+    running = np.concatenate((np.zeros((1, columns)), np.cumsum(np.minimum(node, _BLOCKED), axis=0)))
     edges = np.full((len(move_set), count, columns), np.inf)
     for edge, move in zip(edges, move_set):
         steps = len(move.path)
         low, high = max(0, -move.cells), min(columns, columns - move.cells)
         if steps < count and low < high:
             total = np.full((count - steps, high - low), CHANGE_COST * abs(move.cells) * OFFSET_STEP_M)
-            for j, cell in enumerate(move.path, start=1):
-                total += node[j : j + count - steps, low + cell : high + cell]
-            edge[: count - steps, low:high] = total
-    # From one station, no two (move, column) pairs reach the same node: a station's moves relax at once.
+            ends = np.flatnonzero(np.diff(np.append(move.path, move.path[-1] + 1)))  # last index of each run
+            first = 0
+            for last in ends:
+                cell = move.path[last]
+                window = running[:, low + cell : high + cell]
+                total += window[last + 2 : last + 2 + count - steps] - window[first + 1 : first + 1 + count - steps]
+                first = last + 1
+            edge[: count - steps, low:high] = np.where(total < _BLOCKED / 2, total, np.inf)
+    # From one station, no two (move, column) pairs reach the same node: a station's moves relax at once. Moves that
+    # leave the lattice or pass the horizon cost inf, so their clipped targets are never written.
     steps = np.array([len(move.path) for move in move_set])
     shift = np.array([move.cells for move in move_set])
-    target_column = np.arange(columns)[None, :] + shift[:, None]
-    inside = (target_column >= 0) & (target_column < columns)
-    target_column = target_column.clip(0, columns - 1)
-    value = np.full((count, columns), np.inf)
-    value[0, start] = 0.0
-    came_from = np.full((count, columns, 2), -1, dtype=np.int64)  # (move, column) each node was reached from
-    move_index = np.broadcast_to(np.arange(len(move_set))[:, None], target_column.shape)
-    from_column = np.broadcast_to(np.arange(columns)[None, :], target_column.shape)
+    target = steps[:, None] * columns + (np.arange(columns)[None, :] + shift[:, None]).clip(0, columns - 1)
+    came = np.arange(len(move_set))[:, None] * columns + np.arange(columns)[None, :]  # (move, column) as one index
+    value = np.full(count * columns, np.inf)
+    value[start] = 0.0
+    came_from = np.full(count * columns, -1, dtype=np.int64)
     for station in range(count - 1):
-        if not np.isfinite(value[station]).any():
+        here = value[station * columns : (station + 1) * columns]
+        if not np.isfinite(here).any():
             continue
-        candidate = value[station][None, :] + edges[:, station]
-        target_station = np.broadcast_to((station + steps).clip(max=count - 1)[:, None], target_column.shape)
-        better = inside & (candidate < value[target_station, target_column])
-        rows, cols = target_station[better], target_column[better]
-        value[rows, cols] = candidate[better]
-        came_from[rows, cols, 0] = move_index[better]
-        came_from[rows, cols, 1] = from_column[better]
+        candidate = here[None, :] + edges[:, station]
+        reached = (target + station * columns).clip(max=count * columns - 1)
+        better = candidate < value[reached]
+        value[reached[better]] = candidate[better]
+        came_from[reached[better]] = came[better]
+    value = value.reshape(count, columns)
+    came_from = came_from.reshape(count, columns)
     end = int(np.argmin(value[-1]))
     if not np.isfinite(value[-1, end]):
         return None
     columns_at = np.empty(count, dtype=np.int64)
     station, column = count - 1, end
     while station > 0:
-        index, before = came_from[station, column]
+        index, before = divmod(int(came_from[station, column]), columns)
         move = move_set[index]
         first = station - len(move.path)
         columns_at[first + 1 : station + 1] = before + move.path
@@ -341,36 +351,41 @@ def search(costs: LatticeCosts, move_set: Sequence[Move]) -> Corridor | None:
     return costs.corridor(offsets)
 
 
-def carried_over(costs: LatticeCosts, points: np.ndarray) -> np.ndarray | None:
-    """A committed corridor's offsets at this lattice's stations: its centreline projected onto the reference line,
-    its last offset held past its end; None when none of it lies ahead of the bike."""
+def committed_band(costs: LatticeCosts, points: np.ndarray) -> np.ndarray | None:
+    """The nodes (N, A) within ``COMMIT_BAND_M`` of a committed corridor's centreline ``(P, 2)`` projected onto this
+    lattice, as far as it reaches (every node past its end, and the bike's own station); None when none of it lies
+    ahead of the bike."""
+    stations = costs.lattice.stations
     s, d = costs.lattice.reference.project(points[:, 0], points[:, 1])
     order = np.argsort(s)
     s, d = s[order], d[order]
-    if s[-1] <= costs.lattice.stations[0]:
+    if s[-1] <= stations[0]:
         return None
-    offsets = np.interp(costs.lattice.stations, s, d)
-    offsets[0] = costs.lattice.start_offset
-    return offsets
+    near = np.abs(costs.lattice.offsets[None, :] - np.interp(stations, s, d)[:, None]) <= COMMIT_BAND_M
+    near[(stations > s[-1]) | (stations == stations[0])] = True
+    return near
 
 
 @dataclass(frozen=True)
 class Choice:
     corridor: Corridor
     reason: Reason
-    """``none``: nothing was committed; ``kept``: the committed one, still as good; ``new``: a clearly cheaper one;
-    ``old infeasible``: the committed one now runs into a standing obstacle, or lies behind the bike."""
+    """``none``: nothing was committed; ``kept``: the committed way, still as good (re-planned within its band);
+    ``new``: a clearly cheaper one; ``old infeasible``: standing obstacles close the committed way, the bike left it,
+    or it lies behind the bike."""
 
 
-def choose(found: Corridor | None, costs: LatticeCosts, committed: np.ndarray | None) -> Choice | None:
-    """The corridor to follow: the committed one (its centreline ``(P, 2)``), priced on this request's map, unless
-    the one found is clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or the old one became infeasible."""
+def choose(costs: LatticeCosts, move_set: Sequence[Move], committed: np.ndarray | None) -> Choice | None:
+    """The corridor to follow: the cheapest, or with a ``committed`` centreline ``(P, 2)`` the cheapest within its
+    band (the same gap, re-planned on this request's map and on to the new horizon), unless the cheapest of all is
+    clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or none lies within the band."""
+    found = search(costs, move_set)
     if committed is None:
         return None if found is None else Choice(found, "none")
-    offsets = carried_over(costs, committed)
-    old = None if offsets is None else costs.corridor(offsets)
-    if old is None or not math.isfinite(old.cost):
+    band = committed_band(costs, committed)
+    kept = None if band is None else search(costs, move_set, band)
+    if kept is None:
         return None if found is None else Choice(found, "old infeasible")
-    if found is not None and found.cost < SWITCH_RATIO * old.cost - SWITCH_MARGIN:
+    if found is not None and found.cost < SWITCH_RATIO * kept.cost - SWITCH_MARGIN:
         return Choice(found, "new")
-    return Choice(old, "kept")
+    return Choice(kept, "kept")

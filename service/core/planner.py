@@ -26,7 +26,6 @@ from service.core.corridor import (
     choose,
     lattice_grid,
     moves,
-    search,
 )
 from service.core.critics import DEFAULT_CRITICS, CostWeights, Critic, RolloutBatch, Score
 from service.core.dynamics import BikeParams, Rollouts, simulate
@@ -337,8 +336,7 @@ class Planner:
         grid = lattice_grid(lattice, request.risk_map, request.intrinsics, request.extrinsics, footprint)
         circles = np.array([[o.x, o.y, o.radius] for o in request.obstacles], dtype=np.float64).reshape(-1, 3)
         costs = LatticeCosts(lattice, grid, circles, self.bike.width / 2, (request.goal_x, request.goal_y))
-        found = search(costs, moves(lattice, self.bike))
-        return choose(found, costs, request.committed)
+        return choose(costs, moves(lattice, self.bike), request.committed)
 
     def _start(self, requests: Sequence[PlanRequest]) -> torch.Tensor:
         states = [[r.state.x, r.state.y, r.state.yaw, r.state.v, r.state.steer] for r in requests]
