@@ -14,8 +14,7 @@ small price per metre of lateral change; a station within reach of a standing ob
 A lattice rather than a long-horizon sampler (MPPI): the way through may be one gap two metres aside and ten
 metres on, which random samples find by luck and not the same way twice. The lattice looks at every offset, costs a
 few numpy passes, and prices any path the same way from one request to the next, which commitment needs
-(``choose``: the committed way is re-planned within a band round it, and kept unless the best of all is clearly
-cheaper).
+(``choose``).
 
 The reference line is the request's route (world points in order: the road's centre line or the rider's intended
 line ahead), or without one the straight line from the bike towards the goal; offsets are > 0 to its left. The
@@ -46,9 +45,9 @@ STATION_M = 1.0
 OFFSET_STEP_M = 0.25
 OFFSET_RANGE_M = 6.0
 """Each side of the reference line: a two-lane road and its shoulders round a route in either lane."""
-MOVE_CELLS = (1, 2, 3, 4, 6, 8, 12, 16)
-"""The lateral changes of one move, in offset steps (0.25 m to 4 m): the others are two moves; every one of the 16
-would cost twice the search time for paths a few centimetres shorter."""
+MOVE_CELLS = tuple(range(1, 17))
+"""The lateral changes of one move, in offset steps: every one from 0.25 m to 4 m; larger ones are several moves.
+(Only 8 of them, 1, 2, 3, 4, 6, 8, 12 and 16 steps, halved the search's time and lost one tuning seed in 30.)"""
 GRID_RESOLUTION_M = 0.1
 """Coarser than the DWA's grid: the lattice's own steps are 0.25 m and 1 m."""
 REFERENCE_COST = 0.02
@@ -65,10 +64,7 @@ OBSTACLE_CLEARANCE_M = 0.2
 SWITCH_RATIO = 0.8
 SWITCH_MARGIN = 1.0
 """A new corridor replaces the committed one when it costs less than ``SWITCH_RATIO`` × the committed way's cost
-minus ``SWITCH_MARGIN`` (risk units × m, about a pothole's 0.7 m under the body), or the committed way closed."""
-COMMIT_BAND_M = 0.75
-"""The committed way: paths within this of the committed centreline, as far as it reached. Re-planned within it
-each request (the map moves on, the horizon too), it keeps to the same gap without keeping its every wiggle."""
+minus ``SWITCH_MARGIN`` (risk units × m, about a pothole's 0.7 m under the body), or the old one became infeasible."""
 _BLOCKED = 1e9
 """An infeasible station's cost inside the search's running sums."""
 _QUINTIC_PEAK_CURVATURE = 10.0 / math.sqrt(3.0)
@@ -289,10 +285,10 @@ class LatticeCosts:
         return Corridor(np.stack((x, y), axis=1), offsets, self.path_cost(offsets))
 
 
-def search(costs: LatticeCosts, move_set: Sequence[Move], within: np.ndarray | None = None) -> Corridor | None:
-    """The cheapest path from the bike's offset to the horizon, by dynamic programming over the stations, through
-    the nodes ``within`` (N, A) allows (all by default); None when standing obstacles close every way."""
-    node = costs.nodes if within is None else np.where(within, costs.nodes, np.inf)
+def search(costs: LatticeCosts, move_set: Sequence[Move]) -> Corridor | None:
+    """The cheapest path from the bike's offset to the horizon, by dynamic programming over the stations; None when
+    standing obstacles close every way."""
+    node = costs.nodes
     count, columns = node.shape
     lattice = costs.lattice
     start = int(np.argmin(np.abs(lattice.offsets - lattice.start_offset)))
@@ -351,41 +347,38 @@ def search(costs: LatticeCosts, move_set: Sequence[Move], within: np.ndarray | N
     return costs.corridor(offsets)
 
 
-def committed_band(costs: LatticeCosts, points: np.ndarray) -> np.ndarray | None:
-    """The nodes (N, A) within ``COMMIT_BAND_M`` of a committed corridor's centreline ``(P, 2)`` projected onto this
-    lattice, as far as it reaches (every node past its end, and the bike's own station); None when none of it lies
-    ahead of the bike."""
-    stations = costs.lattice.stations
+def carried_over(costs: LatticeCosts, points: np.ndarray) -> np.ndarray | None:
+    """A committed corridor's offsets at this lattice's stations: its centreline projected onto the reference line,
+    its last offset held past its end; None when none of it lies ahead of the bike."""
     s, d = costs.lattice.reference.project(points[:, 0], points[:, 1])
     order = np.argsort(s)
     s, d = s[order], d[order]
-    if s[-1] <= stations[0]:
+    if s[-1] <= costs.lattice.stations[0]:
         return None
-    near = np.abs(costs.lattice.offsets[None, :] - np.interp(stations, s, d)[:, None]) <= COMMIT_BAND_M
-    near[(stations > s[-1]) | (stations == stations[0])] = True
-    return near
+    offsets = np.interp(costs.lattice.stations, s, d)
+    offsets[0] = costs.lattice.start_offset
+    return offsets
 
 
 @dataclass(frozen=True)
 class Choice:
     corridor: Corridor
     reason: Reason
-    """``none``: nothing was committed; ``kept``: the committed way, still as good (re-planned within its band);
-    ``new``: a clearly cheaper one; ``old infeasible``: standing obstacles close the committed way, the bike left it,
-    or it lies behind the bike."""
+    """``none``: nothing was committed; ``kept``: the committed one, still as good; ``new``: a clearly cheaper one;
+    ``old infeasible``: the committed one now runs into a standing obstacle, or lies behind the bike."""
 
 
 def choose(costs: LatticeCosts, move_set: Sequence[Move], committed: np.ndarray | None) -> Choice | None:
-    """The corridor to follow: the cheapest, or with a ``committed`` centreline ``(P, 2)`` the cheapest within its
-    band (the same gap, re-planned on this request's map and on to the new horizon), unless the cheapest of all is
-    clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or none lies within the band."""
+    """The corridor to follow: the cheapest, or the ``committed`` one (its centreline ``(P, 2)``, priced on this
+    request's map) unless the cheapest is clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or the committed
+    one became infeasible."""
     found = search(costs, move_set)
     if committed is None:
         return None if found is None else Choice(found, "none")
-    band = committed_band(costs, committed)
-    kept = None if band is None else search(costs, move_set, band)
-    if kept is None:
+    offsets = carried_over(costs, committed)
+    old = None if offsets is None else costs.corridor(offsets)
+    if old is None or not math.isfinite(old.cost):
         return None if found is None else Choice(found, "old infeasible")
-    if found is not None and found.cost < SWITCH_RATIO * kept.cost - SWITCH_MARGIN:
+    if found is not None and found.cost < SWITCH_RATIO * old.cost - SWITCH_MARGIN:
         return Choice(found, "new")
-    return Choice(kept, "kept")
+    return Choice(old, "kept")

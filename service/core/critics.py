@@ -175,7 +175,9 @@ class CorridorCritic:
     name = "corridor"
     # Heavier than the goal's pull (one distance at the end): this is a mean over every waypoint, and a rollout
     # that cuts a corner of the corridor by a metre for a third of its length costs only a third of a metre.
-    default_weight = 2.0
+    # 4 rather than 2 on the tuning seeds 100-129 (oracle perception): the bike lagged the corridor by most of a
+    # metre in a swerve at 2; 26 of 30 passed at 4, 25 at 2.
+    default_weight = 4.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
         rollouts = batch.rollouts
