@@ -146,7 +146,9 @@ def test_advancing_the_bike_while_the_service_plans_changes_no_result(short_scen
     with service_url(None) as base, ClosedLoop(base, settings) as loop:
         for rider_type in (Rider, _PromptRider):
             rng = trial_rng(scenario, 0)
-            outcome = loop.drive(SimEnvironment(scenario.trial(0), rng), "full", rider_type(rng=rng), "overlap")
+            # A stream of its own each: the service keeps a stream's corridor between its plans.
+            stream = f"overlap-{rider_type.__name__}"
+            outcome = loop.drive(SimEnvironment(scenario.trial(0), rng), "full", rider_type(rng=rng), stream)
             paths.append((outcome.record.x, outcome.record.y, outcome.record.lean))
     assert Rider().lags and not Rider(reaction_delay_s=0.0).lags
     assert paths[0] == paths[1] and len(paths[0][0]) > 40
