@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.core.camera import NEAR_PLANE_M
+from service.core.camera import NEAR_PLANE_M, Extrinsics, Intrinsics
 
 DEFAULT_RESOLUTION_M = 0.1
 DEFAULT_HEADING_BIN_RAD = math.radians(5.0)
@@ -41,6 +41,11 @@ class Footprint:
     """``(reach, weight)``: risk up to ``reach`` metres beyond either side counts ``weight`` (reaches rising,
     weights falling), along the body's whole length."""
 
+    @property
+    def reach(self) -> float:
+        """How far from the reference point the footprint and its bands reach, at most, at any heading."""
+        return max(self.front, self.rear) + self.half_width + max((reach for reach, _ in self.bands), default=0.0)
+
 
 @dataclass(frozen=True)
 class GroundGrid:
@@ -56,25 +61,33 @@ class GroundGrid:
     @classmethod
     def covering(
         cls,
-        risk_map: np.ndarray,
-        K: np.ndarray,
-        T_cw: np.ndarray,
+        risk_map: torch.Tensor | np.ndarray,
+        intrinsics: Intrinsics,
+        extrinsics: Extrinsics,
         x: torch.Tensor,
         y: torch.Tensor,
         heading: float,
         margin: float,
+        memory: GroundGrid | None = None,
         resolution: float = DEFAULT_RESOLUTION_M,
     ) -> GroundGrid:
-        """The (H, W) image-space map of the camera ``K``, ``T_cw`` on a grid along ``heading`` that covers the
-        world points ``x, y`` and ``margin`` metres round them."""
+        """The (H, W) image-space map of the camera ``intrinsics``, ``extrinsics`` on a grid along ``heading`` that
+        covers the world points ``x, y`` and ``margin`` metres round them; with a stream's ``memory``
+        (``hazard_memory``), the larger of the two in every cell.
+
+        The one cost source the planner reads on the ground, before inflation: the DWA's footprint grid and the
+        corridor search both start here, so the memory counts in both."""
+        if isinstance(risk_map, torch.Tensor):
+            risk_map = risk_map.detach().cpu().numpy()
+        K, T_cw = intrinsics.matrix(), np.asarray(extrinsics.matrix)
         c, s = math.cos(heading), math.sin(heading)
         along, across = x * c + y * s, y * c - x * s
         low_a, low_c = float(along.min()) - margin, float(across.min()) - margin
         cols = max(2, math.ceil((float(along.max()) + margin - low_a) / resolution) + 1)
         rows = max(2, math.ceil((float(across.max()) + margin - low_c) / resolution) + 1)
         origin = (low_a * c - low_c * s, low_a * s + low_c * c)
-        grid = cls(np.zeros((rows, cols), dtype=np.float32), origin, heading, resolution)
-        return grid.holding(risk_map, K, T_cw)
+        grid = cls(np.zeros((rows, cols), dtype=np.float32), origin, heading, resolution).holding(risk_map, K, T_cw)
+        return grid if memory is None else grid.maximum(memory)
 
     def holding(self, risk_map: np.ndarray, K: np.ndarray, T_cw: np.ndarray) -> GroundGrid:
         """This grid's cells holding the (H, W) image-space map of the camera ``K``, ``T_cw``; cells the image
