@@ -451,8 +451,8 @@ def _run(args: argparse.Namespace) -> int:
         for case in report["cases"]:
             print(
                 f"{case['rollouts']:>6} rollouts x {case['steps']} steps: {case['median_ms']:.3f} ms median, "
-                f"{case['us_per_rollout']:.3f} us/rollout; the DWA alone {case['dwa_alone_median_ms']:.3f} ms "
-                f"(corridor search and tracking: {case['corridor_ratio']:.2f}x)"
+                f"{case['us_per_rollout']:.3f} us/rollout; with the corridor search "
+                f"{case['with_corridor_median_ms']:.3f} ms ({case['corridor_ratio']:.2f}x)"
             )
         reference = report["reference"]
         print(

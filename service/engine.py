@@ -161,7 +161,7 @@ class DeviceEngine:
             torch.set_num_threads(1)
             cv2.setNumThreads(1)
         self.device = device
-        self.planner = Planner(device=device)
+        self.planner = Planner(device=device, corridors=settings.corridor)
         self.reasoner = build_local_reasoner(settings)
         self.segmenter = build_segmenter(settings, device)
         self.depth_estimator = build_depth_estimator(settings, device)

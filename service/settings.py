@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     riskmap_ttl_s: float = Field(600.0, gt=0.0)
     memory_ttl_s: float = Field(30.0, gt=0.0)
     """A stream's hazard memory is forgotten this long after its last frame (service/core/hazard_memory.py)."""
+    corridor: bool = False
+    """Experimental: search a corridor over 40-80 m before the DWA tracks it (service/core/corridor.py). Off: on the
+    held-out benchmark it did no better than the DWA alone (docs/LOG.md), at 2-4x the planner's time."""
     reason_wait_ms: float = Field(30.0, ge=0.0, le=10_000.0)
     """The longest /riskmap waits for the reasoner on a scene it has no answer for; the call goes on in the
     background and later maps use it. Small: a control step must not wait for a VLM."""

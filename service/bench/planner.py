@@ -88,8 +88,8 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     intrinsics = Intrinsics.from_fov(WIDTH, HEIGHT, math.radians(70.0))
     extrinsics = extrinsics_from_mount(CameraMount(), 0.0, 0.0, 0.0)
     state = BikeState(x=0.0, y=0.0, yaw=0.0, v=10.0, steer=0.0)
-    planner = Planner(device=torch_device)
-    alone = Planner(device=torch_device, corridors=False)  # the DWA without the corridor search and its critic
+    planner = Planner(device=torch_device)  # the service's default: the DWA alone
+    with_corridor = Planner(device=torch_device, corridors=True)  # ARAS_CORRIDOR=true: the search, then tracking
     gridded = Planner(device=torch_device, footprint="grid")  # one read a waypoint, whatever the case's size
     exact = Planner(device=torch_device, footprint="exact")  # every body point sampled: the footprint before
 
@@ -102,7 +102,9 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     for grid in grids:
         plan_request = request(grid)
         median = _median_ms(lambda plan_request=plan_request: planner.plan(plan_request), repeats, synchronize)
-        alone_ms = _median_ms(lambda plan_request=plan_request: alone.plan(plan_request), repeats, synchronize)
+        corridor_ms = _median_ms(
+            lambda plan_request=plan_request: with_corridor.plan(plan_request), repeats, synchronize
+        )
         grid_ms = _median_ms(lambda plan_request=plan_request: gridded.plan(plan_request), repeats, synchronize)
         exact_ms = _median_ms(lambda plan_request=plan_request: exact.plan(plan_request), repeats, synchronize)
         rollouts = plan_request.config.rollouts
@@ -113,8 +115,8 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
                 "steps": steps,
                 "median_ms": median,
                 "us_per_rollout": median * 1e3 / rollouts,
-                "dwa_alone_median_ms": alone_ms,
-                "corridor_ratio": median / alone_ms,
+                "with_corridor_median_ms": corridor_ms,
+                "corridor_ratio": corridor_ms / median,
                 "grid_median_ms": grid_ms,
                 "exact_footprint_median_ms": exact_ms,
                 "speedup_vs_exact_footprint": exact_ms / median,

@@ -264,12 +264,12 @@ class Planner:
         critics: Sequence[Critic] = DEFAULT_CRITICS,
         chunk: int | None = None,
         footprint: FootprintMode = "auto",
-        corridors: bool = True,
+        corridors: bool = False,
     ) -> None:
         """``chunk``: most requests planned in one vectorized call (default: ``CPU_CHUNK`` on a CPU, all of them
         on a GPU). ``footprint``: how the risk under the body is read (``FootprintMode``). ``corridors``: whether
-        requests with a risk map search and follow a corridor (``service/core/corridor.py``); False is the DWA
-        alone, as before it, for comparisons."""
+        requests with a risk map search and follow a corridor (``service/core/corridor.py``); False, the default
+        (the service's ``ARAS_CORRIDOR``), is the DWA alone."""
         self.bike = bike
         self.device = torch.device(device)
         self.critics = tuple(critics)

@@ -24,7 +24,7 @@ from service.core.planner import BikeState, Obstacle, Planner, PlannerConfig, Pl
 from service.synthetic import Pothole, road_scene
 
 BIKE = BikeParams()
-PLANNER = Planner()
+PLANNER = Planner(corridors=True)
 
 
 def _wall(x: float, gaps: tuple[float, ...], width: float = 5.6) -> list[Pothole]:

@@ -14,8 +14,11 @@ import httpx
 import numpy as np
 import pytest
 
+from service.app import create_app
 from service.core.dynamics import BikeParams
 from service.imaging import decode_png16, encode_depth_png
+from service.server import serving_in_thread
+from service.settings import Settings
 from tests.service.conftest import API_KEY, POTHOLE, LiveServer, Sample, bearer
 
 
@@ -172,21 +175,30 @@ def test_plan_with_a_riskmap_id_returns_controls_within_the_bikes_limits(live_se
 
 
 def test_plan_follows_a_corridor_along_the_route_and_keeps_it_for_its_stream(live_server: LiveServer, sample: Sample):
-    riskmap_id = live_server.client.post("/riskmap", **_form(sample)).json()["riskmap_id"]
     route = [{"x": float(x), "y": 0.0} for x in range(-2, 80, 4)]
-    stream = f"bike-{uuid.uuid4().hex[:8]}"
-    streamed = _plan_body(sample, riskmap_id=riskmap_id, route=route, stream_id=stream)
-    first = live_server.client.post("/plan", json=streamed).json()["corridor"]
-    assert first["committed"] and first["reason"] == "none" and len(first["points"]) >= 40
-    assert first["points"][0] == pytest.approx({"x": 0.0, "y": 0.0}, abs=1e-3)
-    second = live_server.client.post("/plan", json=streamed).json()
-    assert second["corridor"]["reason"] == "kept" and second["terms"]["goal"] == 0.0
-    # Without a stream nothing is kept; without the trajectory the corridor's points are left out too.
-    once = live_server.client.post("/plan", json=_plan_body(sample, riskmap_id=riskmap_id, trajectory=False)).json()
-    assert once["corridor"]["points"] == [] and not once["corridor"]["committed"]
-    assert once["corridor"]["reason"] == "none"
-    # Plain DWA has no corridor, route or not.
-    assert live_server.client.post("/plan", json=_plan_body(sample, route=route)).json()["corridor"] is None
+    by_default = live_server.client.post("/riskmap", **_form(sample)).json()["riskmap_id"]
+    assert (
+        live_server.client.post("/plan", json=_plan_body(sample, riskmap_id=by_default, route=route)).json()["corridor"]
+        is None
+    )  # ARAS_CORRIDOR is off by default
+    with (
+        serving_in_thread(create_app(Settings(devices="cpu", corridor=True))) as url,
+        httpx.Client(base_url=url, timeout=30.0) as client,
+    ):
+        riskmap_id = client.post("/riskmap", **_form(sample)).json()["riskmap_id"]
+        stream = f"bike-{uuid.uuid4().hex[:8]}"
+        streamed = _plan_body(sample, riskmap_id=riskmap_id, route=route, stream_id=stream)
+        first = client.post("/plan", json=streamed).json()["corridor"]
+        assert first["committed"] and first["reason"] == "none" and len(first["points"]) >= 40
+        assert first["points"][0] == pytest.approx({"x": 0.0, "y": 0.0}, abs=1e-3)
+        second = client.post("/plan", json=streamed).json()
+        assert second["corridor"]["reason"] == "kept" and second["terms"]["goal"] == 0.0
+        # Without a stream nothing is kept; without the trajectory the corridor's points are left out too.
+        once = client.post("/plan", json=_plan_body(sample, riskmap_id=riskmap_id, trajectory=False)).json()
+        assert once["corridor"]["points"] == [] and not once["corridor"]["committed"]
+        assert once["corridor"]["reason"] == "none"
+        # Plain DWA has no corridor, route or not.
+        assert client.post("/plan", json=_plan_body(sample, route=route)).json()["corridor"] is None
 
 
 def test_request_ids_are_echoed_or_made(live_server: LiveServer):

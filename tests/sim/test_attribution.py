@@ -88,8 +88,7 @@ def test_ahead_is_measured_along_a_bend_from_the_bikes_front_to_the_hazards_reac
 
 
 def test_the_oracle_sees_the_puddle_in_a_bend_sooner_than_the_full_method_and_passes_it():
-    """Our puddle in a bend: the full method's perception finds the water late or not whole (before the corridor
-    search, issue 26, it rode into it; the corridor now takes it round in both trials too); given the renderer's
+    """Our puddle in a bend: the full method's perception finds the water late or not whole; given the renderer's
     masks through ``segments``, the same fusion and planner see it sooner and keep clear of it. Latency is charged
     at a fixed 20 ms a request, so the result does not depend on how busy the machine is."""
     scenario = SCENARIOS / "puddle-in-bend-leaned.json"
