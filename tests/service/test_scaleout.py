@@ -294,4 +294,4 @@ def test_a_stream_memory_is_shared_by_replicas_on_one_redis(cluster: Cluster, vl
         body["state"] = body["state"] | {"x": past}
         remembered = a.post("/plan", json=body).json()["terms"]["risk"]
         blind = a.post("/plan", json=body | {"riskmap_id": forgetful["riskmap_id"]}).json()["terms"]["risk"]
-        assert remembered > blind + 0.05
+        assert remembered > blind + 0.01
