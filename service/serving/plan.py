@@ -57,9 +57,8 @@ async def plan(
         memory = None if stored.memory is None else stored.memory.grid
         # Standing hazards the map's frame saw, placed in the world through that frame's camera (the one given).
         obstacles += tuple(Obstacle(*standing.in_world(extrinsics)) for standing in stored.obstacles)
-        if stream_id is not None:
-            kept = await services.store.get(_corridor_key(stream_id))
-            committed = None if kept is None else np.asarray(json.loads(kept), dtype=np.float64).reshape(-1, 2)
+        if stream_id is not None and services.settings.corridor:  # off, no plan reads or keeps a corridor
+            committed = _committed(await services.store.get(_corridor_key(stream_id)))
     request = PlanRequest(
         state,
         goal[0],
@@ -78,6 +77,18 @@ async def plan(
         points = np.round(result.corridor.corridor.points, 3).tolist()
         await services.store.set(_corridor_key(stream_id), json.dumps(points).encode(), CORRIDOR_TTL_S)
     return result
+
+
+def _committed(record: bytes | None) -> np.ndarray | None:
+    """The kept centreline, (P, 2); None where there is none or the record does not read as one (another version
+    of the service wrote it): the stream then starts afresh."""
+    if record is None:
+        return None
+    try:
+        points = np.asarray(json.loads(record), dtype=np.float64).reshape(-1, 2)
+    except (ValueError, TypeError):
+        return None
+    return points if len(points) >= 2 and np.isfinite(points).all() else None
 
 
 def _corridor_key(stream_id: str) -> str:
