@@ -66,7 +66,7 @@ def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_
     x, y, yaw = state.x, state.y, state.yaw
     speed, tan_steer = speed_and_tan(0)
     lean = state.lean if state.lean is not None else math.atan(state.v**2 * math.tan(state.steer) * lean_gain)
-    max_abs_lean = max_lean_rate = risk_sum = 0.0
+    max_abs_lean = max_lean_rate = risk_sum = risk_peak = 0.0
     closest = math.inf
     for k in range(config.steps):
         yaw_step = speed * tan_steer * config.dt / bike.wheelbase
@@ -82,7 +82,9 @@ def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_
             c, s = math.cos(yaw), math.sin(yaw)
             pixels = [(_project(K, T_cw, x + a * c - o * s, y + a * s + o * c), weight) for a, o, weight in body]
             # A point behind the near plane samples nothing.
-            risk_sum += max(0.0 if p is None else weight * _bilinear(cost_map, *p) for p, weight in pixels)
+            risk = max(0.0 if p is None else weight * _bilinear(cost_map, *p) for p, weight in pixels)
+            risk_sum += risk
+            risk_peak = max(risk_peak, risk)
         for obstacle in request.obstacles:
             gap = math.hypot(x - obstacle.x, y - obstacle.y) - obstacle.radius - bike.width / 2
             closest = min(closest, gap)
@@ -96,6 +98,7 @@ def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_
         "continuity": 0.0
         if state.steer_rate is None
         else abs(steer_rate - state.steer_rate) / float(bike.steer_rate_limit(torch.tensor(state.v))),
+        "peak_risk": risk_peak,
     }
     weights = config.weights
     total = sum(getattr(weights, name) * value for name, value in terms.items())

@@ -1,10 +1,10 @@
 """The planner's cost terms: one small critic each, composed with a weight by the planner (as Nav2 MPPI does).
 
 Every critic scores all rollouts at once and returns ``ψ (B, R)``; some also rule rollouts infeasible.
-The paper's three are goal, speed and risk; lean and obstacles are ours (the plain DWA baseline uses obstacles),
-and so is the corridor: where a request follows one (``service/core/corridor.py``), the corridor critic's distance
-to its centreline takes the place of the goal critic's pull, which is then zero; without a risk map there is no
-corridor, and plain DWA is the paper's.
+The paper's three are goal, speed and risk; lean, obstacles (the plain DWA baseline uses them), continuity and
+the peak risk are ours, and so is the corridor: where a request follows one (``service/core/corridor.py``), the
+corridor critic's distance to its centreline takes the place of the goal critic's pull, which is then zero;
+without a risk map there is no corridor, and plain DWA is the paper's.
 
 A critic carries its name and its default weight β, and ``DEFAULT_CRITICS`` is the one registry: the planner's
 ``CostWeights``, the request's ``planner.weights`` and the answer's ``cost`` and ``terms`` are all derived from it.
@@ -51,6 +51,10 @@ class RolloutBatch:
     where no request of the batch follows one."""
     follows_corridor: torch.Tensor | None = None
     """(B, 1) whether the request follows its corridor (the others' rows of ``corridor`` are padding)."""
+
+    def peak_risk(self) -> torch.Tensor | None:
+        """(B, R) the highest risk under the body along each rollout, or None without a risk map."""
+        return None if self.waypoint_risk is None else self.waypoint_risk.amax(dim=1)
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,26 @@ class RiskCritic:
         if batch.waypoint_risk is None:
             return Score(torch.zeros_like(batch.rollouts.x[:, -1]))
         return Score(batch.waypoint_risk.mean(dim=1))
+
+
+class PeakRiskCritic:
+    """ψ_peak_risk: the highest risk under the body (and its margin) anywhere along the rollout, in [0, C_max];
+    zero with no risk map.
+
+    The paper's ψ_risk is a mean over the horizon, so a rollout that clips a hazard's edge for 2 of its 30
+    waypoints costs a fifteenth of one that rides through it, about what a swerve costs in lean and continuity:
+    the planner clipped edges. Success is never touching, however briefly, and the peak says that. It also makes
+    braking the answer where every way touches: a rollout that stops short touches nothing."""
+
+    name = "peak_risk"
+    # Above the speed critic's whole range (β_speed · v_max ≈ 7 at 50 km/h) for any hazard of cost 0.5 or more:
+    # slowing down, even to a stop, is cheaper than touching. Tuning seeds 200-239, oracle perception: 27 of 40
+    # passed without it, 31 at β 5, 37 at 15, 37 at 40.
+    default_weight = 15.0
+
+    def evaluate(self, batch: RolloutBatch) -> Score:
+        peak = batch.peak_risk()
+        return Score(torch.zeros_like(batch.rollouts.x[:, -1]) if peak is None else peak)
 
 
 class LeanCritic:
@@ -205,6 +229,7 @@ DEFAULT_CRITICS: tuple[Critic, ...] = (
     ObstacleCritic(),
     ContinuityCritic(),
     CorridorCritic(),
+    PeakRiskCritic(),
 )
 
 

@@ -328,7 +328,10 @@ class Planner:
         any_feasible = sampled.any(dim=1)
         fallback = torch.full_like(best, total.shape[1] - 1)
         chosen = torch.where(any_feasible, best, fallback)
-        return self._results(requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen, choices)
+        braking = _braking_for_hazard(accel, batch.peak_risk(), sampled, chosen)
+        return self._results(
+            requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen, choices, braking
+        )
 
     def _corridor(self, request: PlanRequest) -> Choice | None:
         """The corridor search over the request's risk map (none without one: plain DWA stays the paper's)."""
@@ -535,11 +538,12 @@ class Planner:
         sampled_feasible: torch.Tensor,
         chosen: torch.Tensor,
         choices: Sequence[Choice | None],
+        braking: torch.Tensor,
     ) -> list[PlanResult]:
         rows = torch.arange(len(requests), device=chosen.device)
         path_names = ("x", "y", "yaw", "speed", "steer", "lean")
         # One transfer off the device for the whole batch.
-        accel_c, rate_c, total_c, terms_c, weights_c, path_c, feasible_c = (
+        accel_c, rate_c, total_c, terms_c, weights_c, path_c, feasible_c, braking_c = (
             tensor.cpu()
             for tensor in (
                 accel[rows, chosen],
@@ -549,6 +553,7 @@ class Planner:
                 torch.stack(list(weights), dim=1),
                 torch.stack([getattr(rollouts, name)[rows, :, chosen] for name in path_names], dim=1),
                 sampled_feasible.sum(dim=1),
+                braking,
             )
         )
         names = [critic.name for critic in self.critics]
@@ -569,15 +574,43 @@ class Planner:
                     feasible=feasible_count > 0,
                     feasible_rollouts=feasible_count,
                     rollouts=request.config.rollouts,
-                    message=(
-                        f"best of {feasible_count} feasible rollouts"
-                        if feasible_count
-                        else "no feasible rollout: braking straight"
-                    ),
+                    message=_message(feasible_count, bool(braking_c[b]), trajectory[-1].v),
                     corridor=choice,
                 )
             )
         return results
+
+
+BRAKING_MIN_DECEL = 0.5
+"""m/s²: the least deceleration the answer calls braking (a gentler one is holding speed)."""
+TOUCH_RISK = 1e-3
+"""Peak risk above which a rollout touches a hazard (or its margin)."""
+
+
+def _braking_for_hazard(
+    accel: torch.Tensor, peak: torch.Tensor | None, sampled: torch.Tensor, chosen: torch.Tensor
+) -> torch.Tensor:
+    """(B,) whether the chosen rollout brakes because every feasible one that keeps its speed touches a hazard:
+    a closed road, or a hazard too near to steer round. A rollout keeps its speed at the window's top acceleration
+    or at 0, whichever is lower (below the desired speed the top speeds up; above it, it already slows)."""
+    if peak is None:
+        return torch.zeros_like(chosen, dtype=torch.bool)
+    rows = torch.arange(len(chosen), device=chosen.device)
+    sampled_accel = accel[:, :-1]
+    holding_speed = sampled_accel >= sampled_accel.amax(dim=1, keepdim=True).clamp_max(0.0) - 1e-6
+    clear_at_speed = (sampled & holding_speed & (peak[:, :-1] <= TOUCH_RISK)).any(dim=1)
+    return (accel[rows, chosen] <= -BRAKING_MIN_DECEL) & ~clear_at_speed
+
+
+def _message(feasible_count: int, braking_for_hazard: bool, final_speed: float) -> str:
+    if not feasible_count:
+        return "no feasible rollout: braking straight"
+    if braking_for_hazard:
+        return (
+            f"best of {feasible_count} feasible rollouts: braking to {final_speed:.1f} m/s, as every one that keeps "
+            "its speed touches a hazard or its margin"
+        )
+    return f"best of {feasible_count} feasible rollouts"
 
 
 def _unit_grid(count: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:

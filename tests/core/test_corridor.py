@@ -166,7 +166,7 @@ def test_plain_dwa_answers_are_those_of_the_planner_without_the_corridor_critic(
         extrinsics=road_scene([]).extrinsics,
         obstacles=(Obstacle(20.0, 1.0, 0.5),),
     )
-    before = Planner(critics=DEFAULT_CRITICS[:-1]).plan(request)
+    before = Planner(critics=[c for c in DEFAULT_CRITICS if c.name != "corridor"]).plan(request)
     after = PLANNER.plan(request)
     assert after.corridor is None and after.terms["corridor"] == 0.0
     assert (after.accel, after.steer_rate, after.trajectory) == (before.accel, before.steer_rate, before.trajectory)

@@ -16,7 +16,7 @@ NAMES = [critic.name for critic in DEFAULT_CRITICS]
 
 def test_the_contract_keeps_its_names_and_order() -> None:
     # What clients rely on: these exact keys (the OpenAPI drift test checks the rest of the document).
-    assert NAMES == ["goal", "speed", "risk", "lean", "obstacle", "continuity", "corridor"]
+    assert NAMES == ["goal", "speed", "risk", "lean", "obstacle", "continuity", "corridor", "peak_risk"]
 
 
 def test_cost_weights_default_to_each_critics_weight() -> None:

@@ -171,3 +171,37 @@ def test_bad_input_names_the_field(build, field):
     with pytest.raises(InputError) as error:
         build()
     assert error.value.field == field
+
+
+def _closed_road_request(**config) -> PlanRequest:
+    """10 m/s toward a pothole that spans the whole road 21 m ahead: stopping takes 15 m within the window."""
+    trench = Pothole(x=22.0, y=0.0, semi_x=1.0, semi_y=12.0, depth=0.08)
+    scene = road_scene([trench])
+    hazard = Hazard("pothole", scene.masks[0], vlm_risk=0.9, confidence=0.9, depth_m=0.08)
+    risk = fuse_risk_map([hazard], HEIGHT, WIDTH).cost
+    return _request(risk, extrinsics=scene.extrinsics, config=PlannerConfig(**config))
+
+
+@pytest.mark.parametrize("corridors", [False, True])
+def test_a_closed_road_is_braked_for_and_the_answer_says_so(corridors: bool):
+    result = Planner(corridors=corridors).plan(_closed_road_request())
+    assert result.feasible and result.accel <= -1.0
+    assert result.terms["peak_risk"] == 0.0  # it stops short, touching nothing
+    assert (
+        "braking to" in result.message
+        and "every one that keeps its speed touches a hazard or its margin" in result.message
+    )
+    assert result.trajectory[-1].v == pytest.approx(max(0.0, 10.0 + 3.0 * result.accel), abs=1e-3)
+
+
+def test_the_papers_mean_risk_alone_rides_into_a_closed_road():
+    # The trench costs a few waypoints of 30 in the mean: less than the goal distance braking loses.
+    mean_only = PLANNER.plan(_closed_road_request(weights=CostWeights(peak_risk=0.0)))
+    assert mean_only.terms["peak_risk"] > 1.0 and mean_only.accel > -1.0
+    assert "braking" not in mean_only.message
+
+
+def test_a_plan_that_steers_clear_does_not_call_it_braking():
+    result = PLANNER.plan(_request(_risk()))
+    assert result.terms["peak_risk"] == 0.0
+    assert result.message == f"best of {result.feasible_rollouts} feasible rollouts"

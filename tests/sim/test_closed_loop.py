@@ -42,16 +42,28 @@ from tests.stub_service import StubRequest, StubService
 SCENARIOS = Path(__file__).parents[2] / "clients" / "sim" / "scenarios"
 
 
+def _paper_1_shortened(tmp_path_factory: pytest.TempPathFactory, name: str, goal_s_m: float) -> Path:
+    """Paper scenario 1 with its pothole 15 m ahead and its goal at ``goal_s_m``."""
+    scenario = json.loads((SCENARIOS / "paper-1-small-pothole-in-lane.json").read_text())
+    scenario["name"] = name
+    scenario["goal"]["s_m"] = goal_s_m
+    scenario["hazards"][0]["s_m"] = 15.0
+    path = tmp_path_factory.mktemp("scenarios") / f"{name}.json"
+    path.write_text(json.dumps(scenario))
+    return path
+
+
 @pytest.fixture(scope="module")
 def short_scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Paper scenario 1 cut short: the pothole 15 m ahead, the goal at 25 m."""
-    scenario = json.loads((SCENARIOS / "paper-1-small-pothole-in-lane.json").read_text())
-    scenario["name"] = "short-paper-1"
-    scenario["goal"]["s_m"] = 25.0
-    scenario["hazards"][0]["s_m"] = 15.0
-    path = tmp_path_factory.mktemp("scenarios") / "short.json"
-    path.write_text(json.dumps(scenario))
-    return path
+    return _paper_1_shortened(tmp_path_factory, "short-paper-1", 25.0)
+
+
+@pytest.fixture(scope="module")
+def room_after_the_pothole(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The pothole 15 m ahead and the goal 30 m beyond it: room to swerve round it and come back to the goal's
+    line (10 m beyond it is too little at 8 m/s once the swerve clears the margin too)."""
+    return _paper_1_shortened(tmp_path_factory, "room-after-the-pothole", 45.0)
 
 
 @pytest.mark.parametrize("method", ["dwa", "full"])
@@ -356,7 +368,7 @@ def test_a_slot_process_that_dies_fails_the_run_instead_of_hanging(short_scenari
             slots[0].close(at_once=True)
 
 
-def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
+def test_each_job_slot_keeps_to_one_replica(room_after_the_pothole: Path):
     """Two replicas started for the run, two jobs: every replica plans the trials of its slot on the maps it made
     (a risk map id is unknown to the other replica), and both are used."""
     from service.bench.served import metric_value
@@ -365,11 +377,11 @@ def test_each_job_slot_keeps_to_one_replica(short_scenario: Path):
         assert len(set(bases)) == 2
         outcomes = drive_trials(
             bases,
-            load_scenario(short_scenario),
+            load_scenario(room_after_the_pothole),
             "full",
             4,
             jobs=2,
-            settings=LoopSettings(max_time_s=8.0, latency=LatencyMode.parse("fixed:20")),
+            settings=LoopSettings(max_time_s=12.0, latency=LatencyMode.parse("fixed:20")),
         )
         plans = []
         for base in bases:
