@@ -87,10 +87,26 @@ class Rollouts:
     y: torch.Tensor
     yaw: torch.Tensor
     speed: torch.Tensor
-    steer: torch.Tensor
-    lean: torch.Tensor
+    tan_steer: torch.Tensor
+    tan_lean: torch.Tensor
+    """Steering and lean as their tangents: the critics need neither angle at every step, and an arctangent over
+    every waypoint of 10,000 rollouts was a fifth of a plan's time; ``steer`` and ``lean`` convert."""
     max_abs_lean: torch.Tensor
     feasible: torch.Tensor
+
+    @property
+    def steer(self) -> torch.Tensor:
+        return torch.atan(self.tan_steer)
+
+    @property
+    def lean(self) -> torch.Tensor:
+        return torch.atan(self.tan_lean)
+
+    def path(self, rows: torch.Tensor, columns: torch.Tensor) -> torch.Tensor:
+        """``(len(rows), 6, S)``: x, y, yaw, speed, steer and lean of rollout ``columns[i]`` of request ``rows[i]``."""
+        picked = [values[rows, :, columns] for values in (self.x, self.y, self.yaw, self.speed)]
+        picked += [torch.atan(tangent[rows, :, columns]) for tangent in (self.tan_steer, self.tan_lean)]
+        return torch.stack(picked, dim=1)
 
 
 def steering_time(times: torch.Tensor, pulse_s: float | None) -> torch.Tensor:
@@ -141,19 +157,31 @@ def simulate(
     step_length = speed[:, :-1] * dt
     x = (running_sum @ (step_length * torch.cos(heading))).add_(x0)
     y = (running_sum @ (step_length * torch.sin(heading))).add_(y0)
-    lean = torch.atan(speed_sq.mul_(tan_steer).mul_(1.0 / (GRAVITY * bike.wheelbase)))
+    tan_lean = speed_sq.mul_(tan_steer).mul_(1.0 / (GRAVITY * bike.wheelbase))
     # The lean rate is counted from the bike's actual lean, even where its steering lies outside the window.
-    lean[:, 0] = bike.lean(v0[:, 0], steer0[:, 0]) if start_lean is None else start_lean[:, None]
-    max_abs_lean = lean[:, 1:].abs().amax(dim=1)
-    max_lean_rate = torch.diff(lean, dim=1).abs_().amax(dim=1) / dt
-    feasible = (max_abs_lean <= bike.max_lean + 1e-5) & (max_lean_rate <= bike.max_lean_rate + 1e-5)
+    first_lean = bike.lean(v0[:, 0], steer0[:, 0]) if start_lean is None else start_lean[:, None]
+    tan_lean[:, 0] = torch.tan(first_lean)
+    max_abs_lean = torch.atan(tan_lean[:, 1:].abs().amax(dim=1))  # the arctangent is monotone
+    feasible = (max_abs_lean <= bike.max_lean + 1e-5) & _lean_rate_within(tan_lean, (bike.max_lean_rate + 1e-5) * dt)
     return Rollouts(
         x=x,
         y=y,
         yaw=yaw,
         speed=speed[:, 1:],
-        steer=torch.atan(tan_steer[:, 1:]),
-        lean=lean[:, 1:],
+        tan_steer=tan_steer[:, 1:],
+        tan_lean=tan_lean[:, 1:],
         max_abs_lean=max_abs_lean,
         feasible=feasible,
     )
+
+
+def _lean_rate_within(tan_lean: torch.Tensor, step_limit: float) -> torch.Tensor:
+    """``(B, R)`` whether the lean changes by at most ``step_limit`` rad from each step to the next, from the leans'
+    tangents ``(B, S + 1, R)`` without an arctangent: for leans a = atan(p), b = atan(q) within ±90°,
+    |a − b| ≤ θ < 90° ⇔ 1 + pq > 0 and |p − q| ≤ tan θ · (1 + pq) (the tangent of a difference). The second
+    inequality alone implies the first: where 1 + pq ≤ 0 its right side is ≤ 0 and its left side > 0."""
+    if step_limit >= math.pi / 2:
+        return torch.ones_like(tan_lean[:, 0], dtype=torch.bool)
+    after, before = tan_lean[:, 1:], tan_lean[:, :-1]
+    bound = torch.mul(after, before).add_(1.0).mul_(math.tan(step_limit))
+    return ((after - before).abs_() <= bound).all(dim=1)

@@ -541,7 +541,6 @@ class Planner:
         braking: torch.Tensor,
     ) -> list[PlanResult]:
         rows = torch.arange(len(requests), device=chosen.device)
-        path_names = ("x", "y", "yaw", "speed", "steer", "lean")
         # One transfer off the device for the whole batch.
         accel_c, rate_c, total_c, terms_c, weights_c, path_c, feasible_c, braking_c = (
             tensor.cpu()
@@ -551,7 +550,7 @@ class Planner:
                 total[rows, chosen],
                 torch.stack([score.cost[rows, chosen] for score in scores], dim=1),
                 torch.stack(list(weights), dim=1),
-                torch.stack([getattr(rollouts, name)[rows, :, chosen] for name in path_names], dim=1),
+                rollouts.path(rows, chosen),
                 sampled_feasible.sum(dim=1),
                 braking,
             )

@@ -83,3 +83,22 @@ def test_bike_params_are_validated():
         BikeParams(wheelbase=0.0)
     with pytest.raises(InputError, match=r"bike\.max_lean"):
         BikeParams(max_lean=2.0)
+
+
+@pytest.mark.parametrize("speed, steer, start_lean", [(4.0, 0.05, None), (12.0, 0.05, 0.47), (18.0, -0.01, -0.2)])
+def test_feasibility_from_lean_tangents_matches_the_lean_angles_rate(
+    speed: float, steer: float, start_lean: float | None
+):
+    """The lean-rate check works on the leans' tangents; here it is held to the angles' own differences."""
+    generator = torch.Generator().manual_seed(7)
+    accel = torch.rand((1, 2000), generator=generator, dtype=torch.float64) * 6.0 - 4.0
+    steer_rate = torch.rand((1, 2000), generator=generator, dtype=torch.float64) * 1.6 - 0.8
+    first = None if start_lean is None else torch.tensor([start_lean], dtype=torch.float64)
+    dt = 0.1
+    rollouts = _run([0.0, 0.0, 0.0, speed, steer], accel[0].tolist(), steer_rate[0].tolist(), dt, 30, first)
+    start = BIKE.lean(torch.tensor(speed), torch.tensor(steer)) if start_lean is None else torch.tensor(start_lean)
+    leans = torch.cat((start.reshape(1, 1, 1).expand(1, 1, 2000).double(), rollouts.lean), dim=1)
+    rate = torch.diff(leans, dim=1).abs().amax(dim=1) / dt
+    expected = (rollouts.lean.abs().amax(dim=1) <= BIKE.max_lean + 1e-5) & (rate <= BIKE.max_lean_rate + 1e-5)
+    assert torch.equal(rollouts.feasible, expected)
+    assert 0 < int(expected.sum()) < 2000  # both kinds are there
