@@ -169,6 +169,8 @@ class BikeState:
             raise InputError("state.v", "speed must be >= 0 (the bike does not ride backwards)")
         if abs(self.steer) >= math.pi / 2:
             raise InputError("state.steer", "steering angle must lie strictly within ±90°")
+        if self.lean is not None and abs(self.lean) >= math.pi / 2:
+            raise InputError("state.lean", "lean must lie strictly within ±90° (a bike on its wheels)")
 
 
 @dataclass(frozen=True)

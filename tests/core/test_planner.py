@@ -155,6 +155,7 @@ def test_controls_stay_within_the_bikes_limits():
         (lambda: BikeState(0.0, 0.0, 0.0, -1.0, 0.0), "state.v"),
         (lambda: BikeState(0.0, float("inf"), 0.0, 1.0, 0.0), "state.y"),
         (lambda: BikeState(0.0, 0.0, 0.0, 1.0, 2.0), "state.steer"),
+        (lambda: BikeState(0.0, 0.0, 0.0, 1.0, 0.0, lean=-1.6), "state.lean"),
         (lambda: _request(goal_x=float("inf")), "goal.x"),
         (lambda: PlannerConfig(accel_samples=1000), "planner.accel_samples"),
         (lambda: PlannerConfig(lateral_samples=2), "planner.lateral_samples"),

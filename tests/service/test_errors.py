@@ -126,6 +126,7 @@ def _cases(sample: Sample) -> list[tuple[str, str, str, dict, int, str | None]]:
         ("plan: string for a number", "POST", "/plan", {"json": _plan(sample, state__x="1")}, 422, "state.x"),
         ("plan: unknown field", "POST", "/plan", {"json": _plan(sample, goall={"x": 1})}, 422, "goall"),
         ("plan: unknown state field", "POST", "/plan", {"json": _plan(sample, state__speed=3)}, 422, "state.speed"),
+        ("plan: lean past 90 degrees", "POST", "/plan", {"json": _plan(sample, state__lean=2.0)}, 422, "state.lean"),
         (
             "plan: singular intrinsics",
             "POST",
