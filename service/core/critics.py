@@ -124,9 +124,10 @@ class PeakRiskCritic:
     braking the answer where every way touches: a rollout that stops short touches nothing."""
 
     name = "peak_risk"
-    # Above the speed critic's whole range (β_speed · v_max ≈ 7 at 50 km/h) for any hazard of cost 0.5 or more:
-    # slowing down, even to a stop, is cheaper than touching. Tuning seeds 200-239, oracle perception: 27 of 40
-    # passed without it, 31 at β 5, 37 at 15, 37 at 40.
+    # A stop within the horizon costs the speed critic's shortfall and the goal distance it gives up: about 20 at
+    # 10 m/s, 28 at 14 m/s, so it wins over touching a hazard that costs more than 1.3 or 1.9 (the paper
+    # scenarios' fused potholes cost 0.7-2.6); slowing less costs less. Tuning seeds 200-239, oracle perception:
+    # 27 of 40 passed without the critic, 31 at β 5, 37 at 15, 37 at 40.
     default_weight = 15.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
