@@ -14,6 +14,7 @@ Adding a critic is a class here and its entry in ``DEFAULT_CRITICS`` (then regen
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, make_dataclass
+from functools import cached_property
 from typing import Protocol
 
 import torch
@@ -52,8 +53,10 @@ class RolloutBatch:
     follows_corridor: torch.Tensor | None = None
     """(B, 1) whether the request follows its corridor (the others' rows of ``corridor`` are padding)."""
 
+    @cached_property
     def peak_risk(self) -> torch.Tensor | None:
-        """(B, R) the highest risk under the body along each rollout, or None without a risk map."""
+        """(B, R) the highest risk under the body along each rollout, or None without a risk map; computed once, for
+        the peak-risk critic and the planner's braking message."""
         return None if self.waypoint_risk is None else self.waypoint_risk.amax(dim=1)
 
 
@@ -131,7 +134,7 @@ class PeakRiskCritic:
     default_weight = 15.0
 
     def evaluate(self, batch: RolloutBatch) -> Score:
-        peak = batch.peak_risk()
+        peak = batch.peak_risk
         return Score(torch.zeros_like(batch.rollouts.x[:, -1]) if peak is None else peak)
 
 

@@ -330,7 +330,7 @@ class Planner:
         any_feasible = sampled.any(dim=1)
         fallback = torch.full_like(best, total.shape[1] - 1)
         chosen = torch.where(any_feasible, best, fallback)
-        braking = _braking_for_hazard(accel, batch.peak_risk(), sampled, chosen)
+        braking = _braking_for_hazard(accel, batch.peak_risk, sampled, chosen)
         return self._results(
             requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen, choices, braking
         )
