@@ -7,7 +7,7 @@ from service.bench.reference import reference_score
 from service.core.errors import InputError
 from service.core.fusion import FusionWeights, Hazard, fuse_risk_map
 from service.core.planner import BikeState, CostWeights, Obstacle, Planner, PlannerConfig, PlanRequest
-from service.synthetic import Pothole, road_scene
+from service.synthetic import Pothole, RoadScene, road_scene
 
 BLOB = Pothole(x=24.0, y=0.0, semi_x=1.0, semi_y=0.7, depth=0.08)
 SCENE = road_scene([BLOB])
@@ -18,8 +18,8 @@ EXACT = Planner(footprint="exact", corridors=False)  # the DWA alone: what the r
 """Samples every body point in the image, as the per-rollout reference loop does."""
 
 
-def _risk(weights: FusionWeights = FusionWeights()) -> torch.Tensor:
-    hazard = Hazard("pothole", SCENE.masks[0], vlm_risk=0.9, confidence=0.9, depth_m=0.08)
+def _risk(weights: FusionWeights = FusionWeights(), scene: RoadScene = SCENE) -> torch.Tensor:
+    hazard = Hazard("pothole", scene.masks[0], vlm_risk=0.9, confidence=0.9, depth_m=0.08)
     return fuse_risk_map([hazard], HEIGHT, WIDTH, weights).cost
 
 
@@ -178,9 +178,7 @@ def _closed_road_request(**config) -> PlanRequest:
     """10 m/s toward a pothole that spans the whole road 21 m ahead: stopping takes 15 m within the window."""
     trench = Pothole(x=22.0, y=0.0, semi_x=1.0, semi_y=12.0, depth=0.08)
     scene = road_scene([trench])
-    hazard = Hazard("pothole", scene.masks[0], vlm_risk=0.9, confidence=0.9, depth_m=0.08)
-    risk = fuse_risk_map([hazard], HEIGHT, WIDTH).cost
-    return _request(risk, extrinsics=scene.extrinsics, config=PlannerConfig(**config))
+    return _request(_risk(scene=scene), extrinsics=scene.extrinsics, config=PlannerConfig(**config))
 
 
 @pytest.mark.parametrize("corridors", [False, True])
