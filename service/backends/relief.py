@@ -36,6 +36,8 @@ class ReliefParams:
     min_area_m2: float = 0.02
     """Road area a region must cover: about a 15 cm square, smaller than anything a rider must avoid."""
     min_pixels: int = 3
+    noise_sigmas: float = 5.0
+    """A seed must also lie this many standard deviations of the frame's own height noise below the plane."""
 
 
 @dataclass(frozen=True)
@@ -61,8 +63,9 @@ def find_depressions(depth: MetricDepth, params: ReliefParams = ReliefParams()) 
     depth_map, valid, height = geometry.depth.numpy(), geometry.valid.numpy(), geometry.height.numpy()
     # Hysteresis: a region is seeded where it is clearly below the road and takes in the shallower pixels around
     # it that belong to the same hole, out to near its rim (a dip of d below the plane is a height of -d).
-    seeds = valid & (height < -params.min_dip_m)
-    below = valid & (height < -params.min_dip_m * params.rim_fraction)
+    dip = np.maximum(params.min_dip_m, params.noise_sigmas * height_noise_per_m(height, depth_map, valid) * depth_map)
+    seeds = valid & (height < -dip)
+    below = valid & (height < -dip * params.rim_fraction)
     k = depth.intrinsics
     area_scale = k.fx * k.fy * geometry.plane.offset
     count, labels, stats = frame_components(below)
@@ -84,3 +87,13 @@ def find_depressions(depth: MetricDepth, params: ReliefParams = ReliefParams()) 
         mask[window] = inside
         found.append(Depression(mask, deepest, area, min(deepest / params.full_dip_m, 1.0)))
     return found
+
+
+def height_noise_per_m(height: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> float:
+    """The frame's height noise per metre of depth: a robust spread (1.4826 × the median absolute value) of
+    height / depth over the pixels with depth, most of which see the plane itself. A stereo pair's depth error grows
+    with depth², so the height error it causes on the road (the depth error × camera height / depth) grows with
+    depth; exact depth gives about 0, leaving ``min_dip_m`` to rule."""
+    if not valid.any():
+        return 0.0
+    return 1.4826 * float(np.median(np.abs(height[valid]) / depth[valid]))

@@ -33,6 +33,22 @@ def test_a_flat_road_has_no_depression_and_depth_noise_below_the_threshold_makes
     assert find_depressions(MetricDepth(noisy.depth, noisy.intrinsics)) == []
 
 
+def _stereo_like(depth: np.ndarray, seed: int) -> np.ndarray:
+    """A stereo pair's depth: its error grows with depth squared (0.25 m at 10 m), in 8-pixel blocks."""
+    rng = np.random.default_rng(seed)
+    blocks = rng.standard_normal((depth.shape[0] // 8 + 1, depth.shape[1] // 8 + 1))
+    error = np.kron(blocks, np.ones((8, 8)))[: depth.shape[0], : depth.shape[1]]
+    return np.where(depth > 0, depth + 0.0025 * depth**2 * error, 0.0).astype(np.float32)
+
+
+def test_noise_that_grows_with_depth_raises_the_threshold_far_off_and_a_near_hole_is_still_found():
+    flat = road_scene([])
+    assert find_depressions(MetricDepth(_stereo_like(flat.depth, 1), flat.intrinsics)) == []
+    scene = road_scene([Pothole(x=5.0, y=0.0, semi_x=0.6, semi_y=0.4, depth=0.1)])
+    (hole,) = find_depressions(MetricDepth(_stereo_like(scene.depth, 1), scene.intrinsics))
+    assert _iou(hole.mask, scene.masks[0]) > 0.5
+
+
 def test_a_shallow_dip_is_ignored_and_missing_depth_gives_nothing():
     scene = road_scene([Pothole(x=10.0, y=0.0, semi_x=0.6, semi_y=0.4, depth=0.015)])
     depth = MetricDepth(scene.depth, scene.intrinsics)
