@@ -20,7 +20,7 @@ from service.cache.riskmaps import RiskMapStore
 from service.cache.scene_cache import CacheSettings, SceneCache
 from service.cache.stores import MemoryStore, RedisStore, Store
 from service.core.context import Fading
-from service.engine import DeviceEngine, build_local_reasoner, build_remote_reasoner, segmenter_name
+from service.engine import DeviceEngine, batched_kinds, build_remote_reasoner, local_reasoner_names, segmenter_name
 from service.observability import Metrics, new_metrics
 from service.pool import PoolSettings, WorkerPool
 from service.serving.context import Services
@@ -57,21 +57,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = _store(settings, metrics)
         await store.ping()  # so that a password Redis refuses is logged at start-up, not at the first request
+        devices = settings.device_list()
         pool = WorkerPool(
-            settings.device_list(),
+            devices,
             lambda device: DeviceEngine(device, settings).handlers(),
             PoolSettings(
                 queue_size=settings.queue_size,
                 max_batch=settings.max_batch,
                 max_wait_s=settings.max_wait_ms / 1e3,
                 max_backlog_s=None if settings.max_backlog_ms is None else settings.max_backlog_ms / 1e3,
+                batchable=batched_kinds(settings, devices),
             ),
             metrics,
         )
         await pool.start()
         remote = build_remote_reasoner(settings)
-        reasoner = remote or build_local_reasoner(settings)
-        assert reasoner is not None  # settings name one or the other
+        model, prompt_version = (remote.model, remote.prompt_version) if remote else local_reasoner_names(settings)
         cache_settings = CacheSettings(
             ttl_s=settings.cache_ttl_s,
             hamming_k=settings.hamming_k,
@@ -89,8 +90,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             scenes=SceneCache(store, cache_settings, metrics),
             riskmaps=RiskMapStore(store, settings.riskmap_ttl_s, metrics),
             memories=HazardMemoryStore(store, settings.memory_ttl_s),
-            reasoner_model=reasoner.model,
-            prompt_version=reasoner.prompt_version,
+            reasoner_model=model,
+            prompt_version=prompt_version,
             segmenter_name=segmenter_name(settings),
             remote_reasoner=remote,
             reasoning=reasoning,

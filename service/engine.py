@@ -21,9 +21,11 @@ from service.backends.base import (
     RemoteReasoner,
     Segment,
     Segmenter,
+    SegmentRequest,
+    segment_all,
 )
 from service.backends.classical import ClassicalSegmenter
-from service.backends.heuristic import HeuristicReasoner
+from service.backends.heuristic import CueSource, HeuristicReasoner, learned_cue_source, rules_version
 from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter
 from service.backends.road_surface import off_road_mask
 from service.core.camera import Extrinsics, Intrinsics
@@ -36,9 +38,17 @@ from service.pool import BatchHandler
 from service.settings import Settings
 
 
-def build_local_reasoner(settings: Settings) -> Reasoner | None:
-    """The reasoner a worker runs, or None when the reasoner is remote (awaited on the event loop instead)."""
-    return HeuristicReasoner() if settings.reasoner == "heuristic" else None
+def build_local_reasoner(settings: Settings, segmenter: Segmenter) -> Reasoner | None:
+    """The reasoner a worker runs, or None when the reasoner is remote (awaited on the event loop instead). The
+    embedded rules score the learned segmenter's regions where it is the segmenter, else the classical cues."""
+    if settings.reasoner != "heuristic":
+        return None
+    return HeuristicReasoner(learned_cue_source(segmenter) if isinstance(segmenter, LearnedSegmenter) else CueSource())
+
+
+def local_reasoner_names(settings: Settings) -> tuple[str, str]:
+    """``build_local_reasoner``'s (model, prompt version), without loading a segmenter (the workers do)."""
+    return HeuristicReasoner.model, rules_version(settings.segmenter == "learned")
 
 
 def build_remote_reasoner(settings: Settings) -> RemoteReasoner | None:
@@ -70,6 +80,14 @@ def segmenter_name(settings: Settings) -> str:
     """The segmenter's name without loading it (that happens on the workers)."""
     names = {"grounded-sam": "grounded-sam", "learned": LearnedSegmenter.name}
     return names.get(settings.segmenter, ClassicalSegmenter.name)
+
+
+def batched_kinds(settings: Settings, devices: Sequence[str]) -> frozenset[str]:
+    """The job kinds the pool hands to a worker in batches: plans always; risk maps where the learned segmenter
+    runs on a GPU, which does a batch of frames in about the time of one. On a CPU a batch costs the sum of its
+    frames, so there a frame is not held back for the others."""
+    on_gpu = any(torch.device(device).type != "cpu" for device in devices)
+    return frozenset({"plan", "riskmap"} if settings.segmenter == "learned" and on_gpu else {"plan"})
 
 
 def build_depth_estimator(settings: Settings, device: str) -> DepthEstimator | None:
@@ -114,6 +132,10 @@ class RiskmapJob:
     segments: Sequence[Segment] | None = None
     """The client's own masks, one per hazard in ``hazards``' order: the segmenter is skipped."""
     memory: MemoryUpdate | None = None
+
+
+PricedSegments = list[tuple[Segment, float]]
+"""A frame's segments to fuse, each with its contextual risk."""
 
 
 @dataclass(frozen=True)
@@ -162,8 +184,8 @@ class DeviceEngine:
             cv2.setNumThreads(1)
         self.device = device
         self.planner = Planner(device=device, corridors=settings.corridor)
-        self.reasoner = build_local_reasoner(settings)
         self.segmenter = build_segmenter(settings, device)
+        self.reasoner = build_local_reasoner(settings, self.segmenter)
         self.depth_estimator = build_depth_estimator(settings, device)
         self.finds_road = settings.road_surface == "classical"
 
@@ -184,7 +206,9 @@ class DeviceEngine:
     def riskmap(self, jobs: list[RiskmapJob]) -> list[RiskmapOutcome]:
         # No gradients: torch skips its autograd bookkeeping on every op (the same maps, 2 % sooner on the CPU).
         with torch.inference_mode():
-            return [self._riskmap(job) for job in jobs]
+            depths = [self._metric_depth(job) for job in jobs]
+            priced = self._priced_segments([(job, depth) for job, (depth, _) in zip(jobs, depths)])
+            return [self._riskmap(job, *depth, found) for job, depth, found in zip(jobs, depths, priced)]
 
     def _metric_depth(self, job: RiskmapJob) -> tuple[MetricDepth | None, str]:
         """The frame's metric depth: the request's depth image, else the estimator's; or None and why not.
@@ -210,23 +234,37 @@ class DeviceEngine:
         ratio = 0.0 if mask is None else float(mask.mean())
         return mask, OffRoad(mask is not None, ratio, job.weights.off_road_cost)
 
-    def _segments(self, job: RiskmapJob, depth: MetricDepth | None) -> tuple[list[Segment], list[float]]:
-        """The non-empty segments to fuse and each one's contextual risk: the client's own masks with their
-        hazards' risks, or the segmenter's for the hazards' labels and ``also_look_for``, priced by label."""
-        if job.segments is not None:
-            pairs = [(segment, hazard.risk) for segment, hazard in zip(job.segments, job.hazards) if segment.mask.any()]
-            return [segment for segment, _ in pairs], [risk for _, risk in pairs]
-        risk_by_label = {hazard.label.lower(): hazard.risk for hazard in job.hazards}
-        named = {hazard.label.lower() for hazard in job.hazards}
-        labels = [hazard.label for hazard in job.hazards] + [x for x in job.also_look_for if x.lower() not in named]
-        # A segmenter may answer a label it found nothing for with an empty mask: that label is unlocalized.
-        segments = [s for s in self.segmenter.segment(job.frame, labels, depth) if s.mask.any()]
-        return segments, [risk_by_label.get(segment.label.lower(), 0.0) for segment in segments]
+    def _priced_segments(self, jobs: Sequence[tuple[RiskmapJob, MetricDepth | None]]) -> list[PricedSegments]:
+        """Each job's non-empty segments to fuse, each with its contextual risk: the client's own masks with their
+        hazards' risks, or the segmenter's for the hazards' labels and ``also_look_for``, priced by label. The
+        segmenter gets the jobs it is asked for in one batch (``segment_all``)."""
+        requests = {}
+        for index, (job, depth) in enumerate(jobs):
+            if job.segments is None:
+                named = {hazard.label.lower() for hazard in job.hazards}
+                extra = [label for label in job.also_look_for if label.lower() not in named]
+                requests[index] = SegmentRequest(job.frame, [hazard.label for hazard in job.hazards] + extra, depth)
+        found = dict(zip(requests, segment_all(self.segmenter, list(requests.values()))))
+        answers = []
+        for index, (job, _) in enumerate(jobs):
+            if job.segments is not None:
+                pairs = [(segment, hazard.risk) for segment, hazard in zip(job.segments, job.hazards)]
+            else:
+                risk_by_label = {hazard.label.lower(): hazard.risk for hazard in job.hazards}
+                pairs = [(segment, risk_by_label.get(segment.label.lower(), 0.0)) for segment in found[index]]
+            # A segmenter may answer a label it found nothing for with an empty mask: that label is unlocalized.
+            answers.append([(segment, risk) for segment, risk in pairs if segment.mask.any()])
+        return answers
 
-    def _riskmap(self, job: RiskmapJob) -> RiskmapOutcome:
+    def _riskmap(
+        self,
+        job: RiskmapJob,
+        depth: MetricDepth | None,
+        depth_status: str,
+        priced: PricedSegments,
+    ) -> RiskmapOutcome:
         height, width = job.frame.shape[:2]
-        depth, depth_status = self._metric_depth(job)
-        segments, risks = self._segments(job, depth)
+        segments, risks = [segment for segment, _ in priced], [risk for _, risk in priced]
         found = {segment.label.lower() for segment in segments}
         masks = [segment.mask for segment in segments]
         if depth is None:

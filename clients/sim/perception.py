@@ -82,7 +82,7 @@ def configured_backends(settings: Settings | None = None, device: str = "cpu") -
     settings = settings or Settings()
     segmenter = build_segmenter(settings, device)
     off_road = off_road_mask if settings.road_surface == "classical" else None
-    local = build_local_reasoner(settings)
+    local = build_local_reasoner(settings, segmenter)
     if local is not None:
         yield Backends(local.model, local.reason, segmenter, off_road)
         return

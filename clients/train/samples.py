@@ -9,13 +9,14 @@ import cv2
 import numpy as np
 
 from clients.sim.generate import TUNING_SEED_LIMIT, generate_scenario
-from clients.sim.render import Frame, Renderer
+from clients.sim.render import Renderer
 from clients.sim.scenario import Scenario
 from clients.sim.sensors import DEPTH_MODELS, sensed_depth
 from clients.sim.world import Hazard, truth_label
+from service.backends.base import MetricDepth
+from service.backends.learned import height_above_plane
 from service.backends.segnet import CLASSES, INPUT_SIZE, model_inputs
 from service.core.camera import CameraMount, Intrinsics
-from service.core.road_plane import road_geometry
 
 RENDER_SCALE = 2
 """Frames are rendered at this multiple of the internal size (not the scenario camera's 640–1280 pixels, which
@@ -34,16 +35,6 @@ def class_map(instances: np.ndarray, hazards: tuple[Hazard, ...]) -> np.ndarray:
     """(H, W) uint8 class of every pixel of a rendered frame's instance image."""
     lookup = np.array([0, *(CLASSES.index(truth_label(hazard)) for hazard in hazards)], dtype=np.uint8)
     return lookup[instances]
-
-
-def frame_height(frame: Frame, depth: np.ndarray | None) -> np.ndarray | None:
-    """Metres above the road plane fitted to ``depth`` (NaN where unknown); None without depth or a plane."""
-    geometry = None if depth is None else road_geometry(depth, frame.intrinsics)
-    if geometry is None:
-        return None
-    height = geometry.height.numpy().copy()
-    height[~geometry.valid.numpy()] = np.nan
-    return height
 
 
 def sim_samples(seed: int, count: int, size: tuple[int, int] = INPUT_SIZE) -> list[Sample]:
@@ -80,4 +71,9 @@ def sim_sample(scenario: Scenario, renderer: Renderer, index: int, size: tuple[i
     sensor = DEPTH_MODELS[int(rng.integers(len(DEPTH_MODELS)))]
     depth = sensed_depth(sensor, frame.depth, frame.image, trial.intrinsics.fx, rng)
     labels = cv2.resize(class_map(frame.instances, world.hazards), size, interpolation=cv2.INTER_NEAREST)
-    return Sample(model_inputs(frame.image, frame_height(frame, depth), size), labels)
+    return Sample(
+        model_inputs(
+            frame.image, height_above_plane(None if depth is None else MetricDepth(depth, frame.intrinsics)), size
+        ),
+        labels,
+    )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -72,6 +72,31 @@ class Segmenter(Protocol):
         """Masks for the hazards named by ``labels`` (any number per label, possibly none). ``depth``, when the
         request has it, is the frame's geometry; a segmenter that works on appearance alone ignores it."""
         ...
+
+
+@dataclass(frozen=True)
+class SegmentRequest:
+    """One frame's ``Segmenter.segment`` arguments."""
+
+    frame: np.ndarray
+    labels: Sequence[str]
+    depth: MetricDepth | None = None
+
+
+@runtime_checkable
+class BatchSegmenter(Segmenter, Protocol):
+    """A segmenter that does several frames' work in one go: a network's one forward pass over all of them."""
+
+    def segment_batch(self, requests: Sequence[SegmentRequest]) -> list[list[Segment]]:
+        """``segment`` of every request, in order."""
+        ...
+
+
+def segment_all(segmenter: Segmenter, requests: Sequence[SegmentRequest]) -> list[list[Segment]]:
+    """Every request's segments: in one batch where the segmenter takes one, else frame by frame."""
+    if isinstance(segmenter, BatchSegmenter):
+        return segmenter.segment_batch(requests)
+    return [segmenter.segment(request.frame, request.labels, request.depth) for request in requests]
 
 
 class RemoteReasoner(Protocol):

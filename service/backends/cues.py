@@ -136,7 +136,7 @@ def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None, potholes: b
         detail_scale if cone_min_pixels is None else dataclasses.replace(detail_scale, min_area=cone_min_pixels)
     )
     findings += _cone_findings(cv2.cvtColor(blurred, cv2.COLOR_BGR2HSV), cone_scale)
-    return [_cue(kind, _resize_mask(mask, height, width), strength) for kind, mask, strength in findings]
+    return [cue_of(kind, _resize_mask(mask, height, width), strength) for kind, mask, strength in findings]
 
 
 def _at_most(image: np.ndarray, width: int) -> np.ndarray:
@@ -327,7 +327,8 @@ def _resize_mask(mask: np.ndarray, height: int, width: int) -> np.ndarray:
     return cv2.resize(mask.view(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
 
 
-def _cue(kind: str, mask: np.ndarray, strength: float) -> Cue:
+def cue_of(kind: str, mask: np.ndarray, strength: float) -> Cue:
+    """A cue of a non-empty (H, W) bool region, its strength clipped to [0, 1]."""
     moments = cv2.moments(mask.view(np.uint8), binaryImage=True)
     return Cue(
         kind=kind,

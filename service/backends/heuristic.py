@@ -7,11 +7,17 @@ reasons about it, it scores what ``find_cues`` finds with the rules below (all r
 * puddle: 0.20 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): water costs grip, most when leaned over;
 * gravel: 0.25 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): as for water;
 * traffic cone: 0.30 + 0.30·strength, plus 0.20·min(speed / 20 m/s, 1): an obstacle to steer round;
-* a traffic cone marks roadwork, so it adds 0.15 to every surface hazard found with it;
+* roadwork sign: as a traffic cone;
+* a traffic cone or a roadwork sign marks roadwork, so it adds 0.15 to every surface hazard found with it;
 * a puddle touching a pothole is also named a water-filled pothole: the larger of the two risks plus 0.15, for
   the water hides how deep the hole is.
 
 ``strength`` is the strongest cue of the kind, in [0, 1].
+
+What the rules score comes from one of two finders. By default, the classical cues (``find_cues``: contrast,
+texture, colour); these never find a sign. With the learned segmenter (``ARAS_SEGMENTER=learned``), its regions
+(``segmenter_cues``): each region is a cue of its label's kind, its confidence the strength, and a water-filled
+pothole is a pothole cue and a puddle cue on the same pixels, so the touch rule above names it.
 """
 
 from __future__ import annotations
@@ -23,8 +29,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.backends.base import ReasonedHazard, Reasoning
-from service.backends.cues import KINDS, Cue, find_cues
+from service.backends.base import ReasonedHazard, Reasoning, Segmenter
+from service.backends.classical import cue_kinds
+from service.backends.cues import Cue, cue_of, find_cues
 from service.core.errors import require_finite
 
 _NOT_A_VLM = "Classical computer-vision rule, not a VLM."
@@ -64,21 +71,64 @@ _RULES = {
     "puddle": _Rule(0.20, 0.40, 0.40, _lean_factor, surface=True),
     "gravel": _Rule(0.25, 0.40, 0.40, _lean_factor, surface=True),
     "traffic cone": _Rule(0.30, 0.30, 0.20, _speed_factor, surface=False),
+    "roadwork sign": _Rule(0.30, 0.30, 0.20, _speed_factor, surface=False),
 }
+_ROADWORK_MARKERS = ("traffic cone", "roadwork sign")
+
+CueFinder = Callable[[np.ndarray], list[Cue]]
+"""(H, W, 3) uint8 BGR frame -> the regions the rules score."""
+
+SEGMENTER_LABELS = ("pothole", "water-filled pothole", "puddle", "gravel", "traffic cone", "roadwork sign")
+"""What ``segmenter_cues`` asks a segmenter for."""
+
+
+def segmenter_cues(segmenter: Segmenter) -> CueFinder:
+    """A finder of the segmenter's regions (``SEGMENTER_LABELS``, no depth: /reason has none) as cues."""
+
+    def find(frame: np.ndarray) -> list[Cue]:
+        cues = []
+        for segment in segmenter.segment(frame, SEGMENTER_LABELS):
+            kinds = ("roadwork sign",) if segment.label == "roadwork sign" else cue_kinds(segment.label)
+            cues += [cue_of(kind, segment.mask, segment.confidence) for kind in kinds if segment.mask.any()]
+        return cues
+
+    return find
+
+
+@dataclass(frozen=True)
+class CueSource:
+    """Where the rules' cues come from: the finder, and the words every answer names it by."""
+
+    find: CueFinder = find_cues
+    name: str = "Classical computer vision (heuristic-cv, not a VLM)"
+    on_segmenter: bool = False
+
+
+def learned_cue_source(segmenter: Segmenter) -> CueSource:
+    name = f"heuristic-cv (fixed rules, not a VLM) on the regions of {segmenter.name}"
+    return CueSource(segmenter_cues(segmenter), name, on_segmenter=True)
+
+
+def rules_version(on_segmenter: bool) -> str:
+    """The reasoner's prompt version: a scene reasoned on the other finder's cues is cached apart."""
+    return "rules-v1+segmenter" if on_segmenter else "rules-v1"
 
 
 class HeuristicReasoner:
     """Reasoner protocol on classical computer vision (``find_cues`` + fixed rules): not a VLM, and stateless."""
 
     model = "heuristic-cv"
-    prompt_version = "rules-v1"
+
+    def __init__(self, cues: CueSource = CueSource()) -> None:
+        self.cues = cues
+        self.prompt_version = rules_version(cues.on_segmenter)
 
     def reason(self, frame: np.ndarray, speed: float, lean: float) -> Reasoning:
         speed = require_finite("speed", speed)
         lean = require_finite("lean", lean)
-        cues = find_cues(frame)
-        by_kind = {kind: [cue for cue in cues if cue.kind == kind] for kind in KINDS}
-        roadwork = bool(by_kind["traffic cone"])
+        cues = self.cues.find(frame)
+        by_kind = {kind: [cue for cue in cues if cue.kind == kind] for kind in _RULES}
+        roadwork = any(by_kind[kind] for kind in _ROADWORK_MARKERS)
         hazards = [_assess(kind, found, speed, lean, roadwork) for kind, found in by_kind.items() if found]
         water_filled = _water_filled(by_kind, {hazard.label: hazard.risk for hazard in hazards})
         if water_filled is not None:
@@ -89,7 +139,7 @@ class HeuristicReasoner:
                 for cue in cues
             ]
         }
-        return Reasoning(hazards=hazards, summary=_summary(by_kind), details=details)
+        return Reasoning(hazards=hazards, summary=_summary(self.cues.name, by_kind), details=details)
 
 
 def _assess(kind: str, cues: list[Cue], speed: float, lean: float, roadwork: bool) -> ReasonedHazard:
@@ -105,7 +155,7 @@ def _assess(kind: str, cues: list[Cue], speed: float, lean: float, roadwork: boo
         f"{rule.base:.2f} + {rule.per_strength:.2f}·{strength:.2f} + {rule.state_weight:.2f}·({factor_text})"
     )
     if bonus:
-        text += f" + {bonus:.2f} for roadwork (a traffic cone is in view)"
+        text += f" + {bonus:.2f} for roadwork (a traffic cone or roadwork sign is in view)"
     text += f" = {raw:.2f}" + (f", clipped to {risk:.2f}" if risk != raw else "") + f". {_NOT_A_VLM}"
     return ReasonedHazard(label=kind, risk=risk, reasoning=text)
 
@@ -132,8 +182,8 @@ def _count(kind: str, number: int) -> str:
     return f"{number} {noun}" if number == 1 else f"{number} {noun}{'es' if noun.endswith('ch') else 's'}"
 
 
-def _summary(by_kind: dict[str, list[Cue]]) -> str:
+def _summary(source: str, by_kind: dict[str, list[Cue]]) -> str:
     counts = [_count(kind, len(found)) for kind, found in by_kind.items() if found]
     if not counts:
-        return "Classical computer vision (heuristic-cv, not a VLM) found no hazards: the road looks clear."
-    return f"Classical computer vision (heuristic-cv, not a VLM) found {', '.join(counts)}."
+        return f"{source} found no hazards: the road looks clear."
+    return f"{source} found {', '.join(counts)}."

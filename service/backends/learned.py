@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import torch
 
-from service.backends.base import MetricDepth, Segment
+from service.backends.base import MetricDepth, Segment, SegmentRequest
 from service.backends.classical import cue_kinds
 from service.backends.relief import find_depressions
 from service.backends.segnet import CLASSES, load_weights, model_inputs
@@ -55,7 +55,8 @@ def claim_classes(labels: Sequence[str]) -> dict[str, tuple[int, ...]]:
 
 
 class LearnedSegmenter:
-    """Segmenter protocol on the trained network; one Segment per connected region of a requested label's classes."""
+    """BatchSegmenter protocol on the trained network; one Segment per connected region of a requested label's
+    classes. A batch of frames goes through the network in one forward pass (what a GPU worker gains from)."""
 
     name = "segnet (trained on simulated frames only)"
 
@@ -67,40 +68,57 @@ class LearnedSegmenter:
         self.model = loaded.model.to(self.device)
 
     @torch.inference_mode()
-    def probabilities(self, frame: np.ndarray, depth: MetricDepth | None) -> np.ndarray:
-        """(classes, h, w) float32 class probabilities at the internal size."""
-        geometry = None if depth is None else depth.geometry
-        height = None
-        if geometry is not None:
-            height = geometry.height.numpy().copy()
-            height[~geometry.valid.numpy()] = np.nan
-        inputs = torch.from_numpy(model_inputs(frame, height, self.input_size))[None].to(self.device)
-        return self.model(inputs)[0].softmax(0).float().cpu().numpy()
+    def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> np.ndarray:
+        """(frames, classes, h, w) float32 class probabilities at the internal size, in one forward pass."""
+        inputs = np.stack([model_inputs(frame, height_above_plane(depth), self.input_size) for frame, depth in frames])
+        return self.model(torch.from_numpy(inputs).to(self.device)).softmax(1).float().cpu().numpy()
 
     def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
-        wanted = claim_classes(labels)
-        if not wanted:
-            return []
-        size = frame.shape[1], frame.shape[0]
-        probs = self.probabilities(frame, depth)
-        segments = []
-        for label, indices in wanted.items():
-            group = probs[list(indices)].sum(axis=0)
-            margin = group - np.delete(probs, indices, axis=0).max(axis=0)
-            relief = []
-            if POTHOLE in indices and depth is not None:
-                relief = [(hole.mask, hole.strength) for hole in find_depressions(depth)]
-            if (margin > 0).any():
-                # The margin over the best other class is resized, not the labels: region edges then fall between
-                # the internal pixels. Only a label the network found anywhere is resized at all.
-                mask = cv2.resize(margin, size, interpolation=cv2.INTER_LINEAR) > 0
-                confidence = cv2.resize(group, size, interpolation=cv2.INTER_LINEAR)
-            elif relief:
-                mask, confidence = np.zeros(frame.shape[:2], dtype=bool), np.zeros(frame.shape[:2], np.float32)
-            else:
-                continue
-            segments += [Segment(label, region, score) for region, score in _regions(mask, confidence, relief)]
-        return segments
+        return self.segment_batch([SegmentRequest(frame, labels, depth)])[0]
+
+    def segment_batch(self, requests: Sequence[SegmentRequest]) -> list[list[Segment]]:
+        wanted = [claim_classes(request.labels) for request in requests]
+        asked = [index for index, classes in enumerate(wanted) if classes]
+        found: list[list[Segment]] = [[] for _ in requests]
+        if asked:
+            probs = self.probabilities([(requests[index].frame, requests[index].depth) for index in asked])
+            for index, frame_probs in zip(asked, probs):
+                found[index] = _segments(requests[index], wanted[index], frame_probs)
+        return found
+
+
+def height_above_plane(depth: MetricDepth | None) -> np.ndarray | None:
+    """Metres above the frame's fitted road plane, NaN where unknown; None without depth or a plane."""
+    geometry = None if depth is None else depth.geometry
+    if geometry is None:
+        return None
+    height = geometry.height.numpy().copy()
+    height[~geometry.valid.numpy()] = np.nan
+    return height
+
+
+def _segments(request: SegmentRequest, wanted: dict[str, tuple[int, ...]], probs: np.ndarray) -> list[Segment]:
+    """One Segment per connected region of each wanted label's classes in a frame's (classes, h, w) ``probs``."""
+    frame, depth = request.frame, request.depth
+    size = frame.shape[1], frame.shape[0]
+    segments = []
+    for label, indices in wanted.items():
+        group = probs[list(indices)].sum(axis=0)
+        margin = group - np.delete(probs, indices, axis=0).max(axis=0)
+        relief = []
+        if POTHOLE in indices and depth is not None:
+            relief = [(hole.mask, hole.strength) for hole in find_depressions(depth)]
+        if (margin > 0).any():
+            # The margin over the best other class is resized, not the labels: region edges then fall between
+            # the internal pixels. Only a label the network found anywhere is resized at all.
+            mask = cv2.resize(margin, size, interpolation=cv2.INTER_LINEAR) > 0
+            confidence = cv2.resize(group, size, interpolation=cv2.INTER_LINEAR)
+        elif relief:
+            mask, confidence = np.zeros(frame.shape[:2], dtype=bool), np.zeros(frame.shape[:2], np.float32)
+        else:
+            continue
+        segments += [Segment(label, region, score) for region, score in _regions(mask, confidence, relief)]
+    return segments
 
 
 def _regions(

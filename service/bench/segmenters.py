@@ -67,7 +67,7 @@ def segmenter_timings(repeats: int = 50) -> dict[str, float | str]:
 
         with torch.inference_mode():
             return {
-                "network_ms": _median_ms(lambda i: learned.probabilities(frames[i][0], None), repeats, len(frames)),
+                "network_ms": _median_ms(lambda i: learned.probabilities([(frames[i][0], None)]), repeats, len(frames)),
                 "learned_segment_ms": _median_ms(whole(learned), repeats, len(frames)),
                 "classical_segment_ms": _median_ms(whole(classical), repeats, len(frames)),
                 "frame": f"{frames[0][0].shape[1]}x{frames[0][0].shape[0]}",

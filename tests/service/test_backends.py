@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.backends.base import Reasoner, Segmenter
+from service.backends.base import Reasoner, Segment, Segmenter
 from service.backends.classical import ClassicalSegmenter, cue_kinds
 from service.backends.cues import ROAD_TOP, _median_count, _road_level, find_cues
-from service.backends.heuristic import HeuristicReasoner
+from service.backends.heuristic import HeuristicReasoner, learned_cue_source
 from service.core.errors import InputError
 
 H, W = 360, 640
@@ -294,3 +294,35 @@ def test_the_cues_medians_are_numpys(seed):
     assert _median_count(values) == float(np.median(values))
     levels = rng.integers(0, 256, size=(5, 6 + seed), dtype=np.uint8)
     np.testing.assert_array_equal(_road_level(levels), np.median(levels, axis=1, keepdims=True).astype(np.float32))
+
+
+class _GivenSegments:
+    """A segmenter that finds the segments it was given, of the labels asked for, and records the depth asked with."""
+
+    name = "given-segments (a test stand-in)"
+
+    def __init__(self, segments: list[Segment]) -> None:
+        self.segments, self.depths = segments, []
+
+    def segment(self, frame: np.ndarray, labels, depth=None) -> list[Segment]:
+        self.depths.append(depth)
+        return [segment for segment in self.segments if segment.label in labels]
+
+
+def test_on_the_learned_segmenter_the_rules_score_its_regions_signs_and_water_filled_potholes_included():
+    frame = _road()
+    hole, sign = np.zeros(frame.shape[:2], bool), np.zeros(frame.shape[:2], bool)
+    hole[250:270, 100:160] = True
+    sign[120:150, 500:520] = True
+    segmenter = _GivenSegments([Segment("water-filled pothole", hole, 0.8), Segment("roadwork sign", sign, 0.6)])
+    reasoner = HeuristicReasoner(learned_cue_source(segmenter))
+    reasoning = reasoner.reason(frame, 10.0, 0.0)
+    risks = {hazard.label: hazard.risk for hazard in reasoning.hazards}
+    assert set(risks) == {"pothole", "puddle", "roadwork sign", "water-filled pothole"}
+    # pothole: 0.30 + 0.40·0.8 + 0.30·(10 / 20) + 0.15, the sign marking roadwork; sign: 0.30 + 0.30·0.6 + 0.20·0.5
+    assert risks["pothole"] == pytest.approx(0.92) and risks["roadwork sign"] == pytest.approx(0.58)
+    assert risks["water-filled pothole"] == pytest.approx(min(max(risks["pothole"], risks["puddle"]) + 0.15, 1.0))
+    assert segmenter.depths == [None]  # /reason has no depth
+    assert "not a VLM" in reasoning.summary and segmenter.name in reasoning.summary
+    assert all("not a VLM" in hazard.reasoning for hazard in reasoning.hazards)
+    assert reasoner.prompt_version != HeuristicReasoner().prompt_version  # cached apart from the classical cues'

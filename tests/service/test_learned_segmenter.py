@@ -16,10 +16,12 @@ from clients.sim.perception import LABELS, approach_frames
 from clients.train.command import REGRESSION
 from clients.train.heldout import held_out_iou
 from service.app import create_app
-from service.backends.base import MetricDepth
+from service.backends.base import MetricDepth, SegmentRequest
 from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter, _regions, claim_classes, label_classes
 from service.backends.local_models import ModelLoadError
 from service.backends.segnet import CLASSES, SegNet, load_weights, save_weights
+from service.core.fusion import FusionWeights
+from service.engine import DeviceEngine, LabelledRisk, RiskmapJob, batched_kinds
 from service.imaging import encode_depth_png
 from service.server import serving_in_thread
 from service.settings import Settings
@@ -49,6 +51,48 @@ def test_masks_have_the_frames_size(segmenter: LearnedSegmenter):
         for segment in segmenter.segment(frame.image, LABELS, depth):
             assert segment.mask.shape == frame.image.shape[:2] and segment.mask.dtype == bool
             assert 0.0 <= segment.confidence <= 1.0
+
+
+def _frames(count: int) -> list:
+    """Approach frames of generated scenario 3 (below the held-out seeds), each at a size of its own."""
+    views = list(approach_frames(generate_scenario(3), 0, (20.0, 12.0, 8.0)))[:count]
+    return [frame for _, frame in views]
+
+
+def test_a_batch_of_frames_is_segmented_as_each_one_alone(segmenter: LearnedSegmenter):
+    frames = _frames(3)
+    requests = [
+        SegmentRequest(frames[0].image, LABELS, MetricDepth(frames[0].depth, frames[0].intrinsics)),
+        SegmentRequest(frames[1].image[::2, ::2].copy(), ["pothole", "puddle"]),
+        SegmentRequest(frames[2].image, []),
+    ]
+    batched = segmenter.segment_batch(requests)
+    alone = [segmenter.segment(request.frame, request.labels, request.depth) for request in requests]
+    assert batched[2] == [] and any(batched)
+    for many, one in zip(batched, alone):
+        assert [s.label for s in many] == [s.label for s in one]
+        assert [s.confidence for s in many] == pytest.approx([s.confidence for s in one], abs=1e-5)
+        # A batch may take other CPU kernels than one frame: a pixel on a region's very edge may differ.
+        assert all((a.mask != b.mask).mean() < 1e-4 for a, b in zip(many, one))
+
+
+def test_a_worker_maps_a_batch_of_frames_as_each_one_alone():
+    engine = DeviceEngine("cpu", Settings(devices="cpu", segmenter="learned", reasoner="heuristic"))
+    jobs = [
+        RiskmapJob(
+            frame.image, [LabelledRisk("puddle", 0.5)], FusionWeights(), frame.depth, frame.intrinsics, ["pothole"]
+        )
+        for frame in _frames(2)
+    ]
+    batched, alone = engine.riskmap(jobs), [engine.riskmap([job])[0] for job in jobs]
+    assert all(outcome.hazards for outcome in batched)
+    for many, one in zip(batched, alone):
+        assert np.abs(many.cost - one.cost).mean() < 1e-4
+        assert [hazard.label for hazard in many.hazards] == [hazard.label for hazard in one.hazards]
+    # Batched on a GPU only: on a CPU a batch costs the sum of its frames.
+    assert batched_kinds(Settings(segmenter="learned"), ["cuda:0"]) == {"plan", "riskmap"}
+    assert batched_kinds(Settings(segmenter="learned"), ["cpu", "cpu"]) == {"plan"}
+    assert batched_kinds(Settings(segmenter="classical"), ["cuda:0"]) == {"plan"}
 
 
 def test_the_shipped_weights_keep_their_cards_iou_on_a_small_held_out_set(segmenter: LearnedSegmenter):
@@ -114,6 +158,11 @@ def test_riskmap_over_http_with_the_learned_segmenter(sample: Sample):
         response = client.post(
             "/riskmap", files={"image": ("f.jpg", sample.jpeg, "image/jpeg"), "depth": depth}, data=form
         )
+        reasoned = client.post("/reason", files={"image": ("f.jpg", sample.jpeg, "image/jpeg")}, data={"speed": "8"})
+    assert reasoned.status_code == 200, reasoned.text
+    # The embedded rules score the network's regions, and say so, and that they are not a VLM.
+    assert reasoned.json()["prompt_version"] == "rules-v1+segmenter"
+    assert LearnedSegmenter.name in reasoned.json()["summary"] and "not a VLM" in reasoned.json()["summary"]
     assert response.status_code == 200, response.text
     body = response.json()
     assert body["segmenter"] == LearnedSegmenter.name
