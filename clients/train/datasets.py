@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from clients.train.samples import Sample
-from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, model_inputs
+from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, model_inputs, model_labels
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _COCO_NAMES = {**{name: index for index, name in enumerate(CLASSES)}, "cone": 5, "sign": 6}
@@ -51,7 +51,7 @@ def _read_image(path: Path) -> np.ndarray:
 
 
 def _sample(image: np.ndarray, labels: np.ndarray, size: tuple[int, int]) -> Sample:
-    return Sample(model_inputs(image, None, size), cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST))
+    return Sample(model_inputs(image, None, size), model_labels(labels, size))
 
 
 def _id_lookup(root: Path) -> np.ndarray:

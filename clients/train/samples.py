@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from clients.sim.generate import TUNING_SEED_LIMIT, generate_scenario
@@ -15,7 +14,7 @@ from clients.sim.sensors import DEPTH_MODELS, sensed_depth
 from clients.sim.world import Hazard, truth_label
 from service.backends.base import MetricDepth
 from service.backends.learned import height_above_plane
-from service.backends.segnet import CLASSES, INPUT_SIZE, model_inputs
+from service.backends.segnet import CLASSES, INPUT_SIZE, model_inputs, model_labels
 from service.core.camera import CameraMount, Intrinsics
 
 RENDER_SCALE = 2
@@ -70,7 +69,7 @@ def sim_sample(scenario: Scenario, renderer: Renderer, index: int, size: tuple[i
     # The sensor's noise follows the scenario camera's own focal length, not the smaller rendering's.
     sensor = DEPTH_MODELS[int(rng.integers(len(DEPTH_MODELS)))]
     depth = sensed_depth(sensor, frame.depth, frame.image, trial.intrinsics.fx, rng)
-    labels = cv2.resize(class_map(frame.instances, world.hazards), size, interpolation=cv2.INTER_NEAREST)
+    labels = model_labels(class_map(frame.instances, world.hazards), size)
     return Sample(
         model_inputs(
             frame.image, height_above_plane(None if depth is None else MetricDepth(depth, frame.intrinsics)), size

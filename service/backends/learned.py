@@ -19,7 +19,7 @@ import torch
 from service.backends.base import MetricDepth, Segment, SegmentRequest
 from service.backends.classical import cue_kinds
 from service.backends.relief import find_depressions
-from service.backends.segnet import CLASSES, load_weights, model_inputs
+from service.backends.segnet import CLASSES, input_rows, load_weights, model_inputs
 from service.core.masks import frame_components
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segnet.pt"
@@ -63,14 +63,16 @@ class LearnedSegmenter:
     def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> None:
         loaded = load_weights(weights)  # a ModelLoadError naming the file fails the worker's load, so /readyz 503
         self.card = loaded.card
-        self.input_size = loaded.input_size
+        self.input_size, self.input_top = loaded.input_size, loaded.input_top
         self.device = torch.device(device)
         self.model = loaded.model.to(self.device)
 
     @torch.inference_mode()
     def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> np.ndarray:
         """(frames, classes, h, w) float32 class probabilities at the internal size, in one forward pass."""
-        inputs = np.stack([model_inputs(frame, height_above_plane(depth), self.input_size) for frame, depth in frames])
+        inputs = np.stack(
+            [model_inputs(frame, height_above_plane(depth), self.input_size, self.input_top) for frame, depth in frames]
+        )
         return self.model(torch.from_numpy(inputs).to(self.device)).softmax(1).float().cpu().numpy()
 
     def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
@@ -83,7 +85,7 @@ class LearnedSegmenter:
         if asked:
             probs = self.probabilities([(requests[index].frame, requests[index].depth) for index in asked])
             for index, frame_probs in zip(asked, probs):
-                found[index] = _segments(requests[index], wanted[index], frame_probs)
+                found[index] = _segments(requests[index], wanted[index], frame_probs, self.input_top)
         return found
 
 
@@ -97,10 +99,14 @@ def height_above_plane(depth: MetricDepth | None) -> np.ndarray | None:
     return height
 
 
-def _segments(request: SegmentRequest, wanted: dict[str, tuple[int, ...]], probs: np.ndarray) -> list[Segment]:
-    """One Segment per connected region of each wanted label's classes in a frame's (classes, h, w) ``probs``."""
+def _segments(
+    request: SegmentRequest, wanted: dict[str, tuple[int, ...]], probs: np.ndarray, top: float
+) -> list[Segment]:
+    """One Segment per connected region of each wanted label's classes in a frame's (classes, h, w) ``probs``
+    of its input window (``top`` of its rows left out above it)."""
     frame, depth = request.frame, request.depth
-    size = frame.shape[1], frame.shape[0]
+    rows = input_rows(frame.shape[0], top)
+    size, above = (frame.shape[1], rows.stop - rows.start), ((rows.start, 0), (0, 0))
     segments = []
     for label, indices in wanted.items():
         group = probs[list(indices)].sum(axis=0)
@@ -111,8 +117,8 @@ def _segments(request: SegmentRequest, wanted: dict[str, tuple[int, ...]], probs
         if (margin > 0).any():
             # The margin over the best other class is resized, not the labels: region edges then fall between
             # the internal pixels. Only a label the network found anywhere is resized at all.
-            mask = cv2.resize(margin, size, interpolation=cv2.INTER_LINEAR) > 0
-            confidence = cv2.resize(group, size, interpolation=cv2.INTER_LINEAR)
+            mask = np.pad(cv2.resize(margin, size, interpolation=cv2.INTER_LINEAR) > 0, above)
+            confidence = np.pad(cv2.resize(group, size, interpolation=cv2.INTER_LINEAR), above)
         elif relief:
             mask, confidence = np.zeros(frame.shape[:2], dtype=bool), np.zeros(frame.shape[:2], np.float32)
         else:

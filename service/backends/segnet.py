@@ -1,14 +1,15 @@
 """The learned hazard segmenter's network, its inputs and its weights file (a small encoder–decoder in torch).
 
 Why this shape: the budget is ~10 ms a frame on one CPU core, which rules out any pretrained backbone (none can be
-downloaded here anyway) and leaves ~150 MFLOP at 192×112. A three-level U-Net-like encoder–decoder (strided convs
-down to 1/8, skip connections back up to 1/2, then bilinear to the input) keeps the thin, distant hazards that a
-plain 1/8-stride head would blur away, at ~0.1 M parameters (about 0.2 MB of float16 weights).
+downloaded here anyway) and leaves about 155 M multiply-adds at 224×128. A three-level U-Net-like encoder–decoder
+(strided convs down to 1/8, skip connections back up to 1/2, then bilinear to the input) keeps the thin, distant
+hazards that a plain 1/8-stride head would blur away, at ~0.1 M parameters (about 0.2 MB of float16 weights).
 
-Inputs, (5, H, W) at the model's internal size: RGB in [-0.5, 0.5]; the height above the fitted road plane in
-decimetres, clipped to [-2, 3] (a pothole's few centimetres below the plane matter, a cone's metre does not); and
-a 0/1 channel saying where that height is known. Without depth both depth channels are 0, so one model serves
-ideal, stereo and RGB-only frames (it is trained with the depth dropped at random).
+Inputs, (5, H, W) at the model's internal size, of the frame's rows below its top quarter (``INPUT_TOP``): RGB in
+[-0.5, 0.5]; the height above the fitted road plane in decimetres, clipped to [-2, 3] (a pothole's few centimetres
+below the plane matter, a cone's metre does not); and a 0/1 channel saying where that height is known. Without
+depth both depth channels are 0, so one model serves ideal, stereo and RGB-only frames (it is trained with the
+depth dropped at random).
 """
 
 from __future__ import annotations
@@ -31,8 +32,15 @@ CLASSES = ("background", "pothole", "water-filled pothole", "puddle", "gravel", 
 IGNORE = 255
 """A label-image value that no loss is computed on."""
 IN_CHANNELS = 5
-INPUT_SIZE = (192, 112)
-"""(width, height) the frame is resized to: 16:9-ish, the generator's and most dash cameras' aspect."""
+INPUT_SIZE = (224, 128)
+"""(width, height) the input window is resized to."""
+INPUT_TOP = 0.25
+"""Share of the frame's rows above the input window, left out. At a level camera half the frame lies above the
+horizon, sky where no road hazard lies; the rows the window gives the network instead lie along the horizon,
+where a hazard 20 m ahead is a few pixels tall. Signs and cones 20 m ahead stand well below the window's top (a
+bike leaned far over tilts the horizon, and the window's top corner on the low side then cuts the ground far off
+on that side). Measured on held-out seeds 10000-10009 against the whole frame at 192×112: IoU at 20 m or nearer
+up for every class (README)."""
 HEIGHT_SCALE_M = 0.1
 HEIGHT_CLIP = (-2.0, 3.0)
 FORMAT = "aras-segnet-1"
@@ -73,9 +81,23 @@ def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return nn.functional.interpolate(x, size=like.shape[-2:], mode="bilinear")
 
 
-def model_inputs(frame: np.ndarray, height_m: np.ndarray | None, size: tuple[int, int] = INPUT_SIZE) -> np.ndarray:
-    """(5, h, w) float32 network input of an (H, W, 3) uint8 BGR frame and, where known, its (H, W) height above
-    the road plane in metres (NaN = unknown)."""
+def input_rows(height: int, top: float = INPUT_TOP) -> slice:
+    """The rows of an image ``height`` rows tall that make the network's input window."""
+    return slice(round(top * height), height)
+
+
+def model_labels(labels: np.ndarray, size: tuple[int, int] = INPUT_SIZE, top: float = INPUT_TOP) -> np.ndarray:
+    """An (H, W) label image's input window at the network's size (nearest label, no blending of classes)."""
+    return cv2.resize(labels[input_rows(labels.shape[0], top)], size, interpolation=cv2.INTER_NEAREST)
+
+
+def model_inputs(
+    frame: np.ndarray, height_m: np.ndarray | None, size: tuple[int, int] = INPUT_SIZE, top: float = INPUT_TOP
+) -> np.ndarray:
+    """(5, h, w) float32 network input of an (H, W, 3) uint8 BGR frame's input window and, where known, its (H, W)
+    height above the road plane in metres (NaN = unknown)."""
+    rows = input_rows(frame.shape[0], top)
+    frame, height_m = frame[rows], None if height_m is None else height_m[rows]
     width, height = size
     small = cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA)
     out = np.zeros((IN_CHANNELS, height, width), dtype=np.float32)
@@ -101,6 +123,11 @@ class Weights:
     def input_size(self) -> tuple[int, int]:
         width, height = self.card["input_size"]
         return int(width), int(height)
+
+    @property
+    def input_top(self) -> float:
+        """``INPUT_TOP`` of the run that made the weights (0, the whole frame, for a card that has none)."""
+        return float(self.card.get("input_top", 0.0))
 
 
 def save_weights(path: Path, model: SegNet, card: dict[str, Any]) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from clients.train.datasets import DatasetError, load_dataset
-from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE
+from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, input_rows
 from service.cli import main
 
 SHAPE = (72, 128)
@@ -83,7 +83,7 @@ def _coco(root: Path, annotations: list[dict]) -> Path:
 
 def test_coco_polygons_and_uncompressed_rle_give_their_classes(tmp_path):
     rle = np.zeros(SHAPE, bool)
-    rle[5:15, 5:25] = True
+    rle[25:35, 5:25] = True
     column_major = rle.T.ravel()
     changes = np.flatnonzero(np.diff(np.concatenate([[0], column_major.astype(int), [0]])))
     runs = np.diff(np.concatenate([[0], changes, [column_major.size]])).tolist()
@@ -95,10 +95,13 @@ def test_coco_polygons_and_uncompressed_rle_give_their_classes(tmp_path):
     (sample,) = load_dataset(_coco(tmp_path, annotations))
     assert set(np.unique(sample.labels)) == {0, CLASSES.index("pothole"), CLASSES.index("traffic cone")}
 
-    def at(row: int, col: int) -> int:  # a pixel of the test image, in the sample's internal size
-        return int(sample.labels[int(row * INPUT_SIZE[1] / SHAPE[0]), int(col * INPUT_SIZE[0] / SHAPE[1])])
+    top = input_rows(SHAPE[0]).start
 
-    assert at(10, 15) == CLASSES.index("traffic cone")  # inside the RLE box
+    def at(row: int, col: int) -> int:  # a pixel of the test image, in the sample's input window and size
+        scale = INPUT_SIZE[1] / (SHAPE[0] - top), INPUT_SIZE[0] / SHAPE[1]
+        return int(sample.labels[int((row - top) * scale[0]), int(col * scale[1])])
+
+    assert at(30, 15) == CLASSES.index("traffic cone")  # inside the RLE box
     assert at(52, 80) == CLASSES.index("pothole")  # inside the polygon
 
 
