@@ -19,7 +19,7 @@ import torch
 from service.backends.base import MetricDepth, Segment, SegmentRequest
 from service.backends.classical import cue_kinds
 from service.backends.relief import find_depressions
-from service.backends.segnet import CLASSES, input_rows, load_weights, model_inputs
+from service.backends.segnet import CLASSES, fused_for_inference, input_rows, load_weights, model_inputs
 from service.core.masks import frame_components
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segnet.pt"
@@ -65,11 +65,11 @@ class LearnedSegmenter:
         self.card = loaded.card
         self.input_size, self.input_top = loaded.input_size, loaded.input_top
         self.device = torch.device(device)
-        self.model = loaded.model.to(self.device)
+        self.model = fused_for_inference(loaded.model).to(self.device)
 
     @torch.inference_mode()
     def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> np.ndarray:
-        """(frames, classes, h, w) float32 class probabilities at the internal size, in one forward pass."""
+        """(frames, classes, h, w) float32 class probabilities over the input window, in one forward pass."""
         inputs = np.stack(
             [model_inputs(frame, height_above_plane(depth), self.input_size, self.input_top) for frame, depth in frames]
         )

@@ -94,6 +94,8 @@ def height_noise_per_m(height: np.ndarray, depth: np.ndarray, valid: np.ndarray)
     height / depth over the pixels with depth, most of which see the plane itself. A stereo pair's depth error grows
     with depth², so the height error it causes on the road (the depth error × camera height / depth) grows with
     depth; exact depth gives about 0, leaving ``min_dip_m`` to rule."""
+    # Every 4th row and column: the median of a sixteenth of the pixels is as robust, and 16x cheaper.
+    height, depth, valid = height[::4, ::4], depth[::4, ::4], valid[::4, ::4]
     if not valid.any():
         return 0.0
     return 1.4826 * float(np.median(np.abs(height[valid]) / depth[valid]))

@@ -14,6 +14,7 @@ depth dropped at random).
 
 from __future__ import annotations
 
+import copy
 import os
 import tempfile
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ import cv2
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from service.backends.local_models import ModelLoadError
 
@@ -75,6 +77,16 @@ class SegNet(nn.Module):
         u2 = self.up2(torch.cat([_resize(d3, d2), d2], 1))
         u1 = self.up1(torch.cat([_resize(u2, d1), d1], 1))
         return _resize(self.head(u1), x)
+
+
+def fused_for_inference(model: SegNet) -> SegNet:
+    """An eval-mode copy with each batch norm folded into the conv before it (its scale and shift become the
+    conv's weights and bias): the same outputs, one op fewer a layer."""
+    fused = copy.deepcopy(model).eval()
+    for layer in fused.modules():
+        if isinstance(layer, nn.Sequential) and len(layer) == 3 and isinstance(layer[1], nn.BatchNorm2d):
+            layer[0], layer[1] = fuse_conv_bn_eval(layer[0], layer[1]), nn.Identity()
+    return fused
 
 
 def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,7 @@ from service.app import create_app
 from service.backends.base import MetricDepth, SegmentRequest
 from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter, _regions, claim_classes, label_classes
 from service.backends.local_models import ModelLoadError
-from service.backends.segnet import CLASSES, SegNet, load_weights, save_weights
+from service.backends.segnet import CLASSES, SegNet, fused_for_inference, load_weights, save_weights
 from service.core.fusion import FusionWeights
 from service.engine import DeviceEngine, LabelledRisk, RiskmapJob, batched_kinds
 from service.imaging import encode_depth_png
@@ -101,6 +101,14 @@ def test_the_shipped_weights_keep_their_cards_iou_on_a_small_held_out_set(segmen
         for label, row in recorded[sensor]["labels"].items():
             if row["iou"] is not None:
                 assert measured[sensor]["labels"][label]["iou"] == pytest.approx(row["iou"], abs=0.05), (sensor, label)
+
+
+def test_batch_norms_folded_into_the_convs_give_the_same_logits():
+    model = load_weights(DEFAULT_WEIGHTS).model
+    inputs = torch.randn(2, 5, 64, 96)
+    with torch.inference_mode():
+        assert torch.allclose(fused_for_inference(model)(inputs), model(inputs), atol=1e-3)
+    assert not any(isinstance(layer, torch.nn.BatchNorm2d) for layer in fused_for_inference(model).modules())
 
 
 def test_labels_name_classes_and_each_class_goes_to_one_label():
