@@ -131,6 +131,8 @@ class Viewpoint:
     x: float
     y: float
     yaw: float
+    hazard: int
+    """Index of the hazard approached in the trial's world."""
 
 
 def approach_frames(
@@ -150,7 +152,7 @@ def approach_frames(
         for step, distance in enumerate(distances_m):
             s = float(hazard_s) - distance
             x, y = road.to_world(s, offset)
-            viewpoint = Viewpoint(distance, float(x), float(y), float(road.centerline(s)[2]))
+            viewpoint = Viewpoint(distance, float(x), float(y), float(road.centerline(s)[2]), index)
             rng = np.random.default_rng([scenario.seed, trial_index, index, step])
             frame = renderer.render(
                 trial.world, trial.appearance, viewpoint.x, viewpoint.y, viewpoint.yaw, 0.0, rng, True

@@ -1,5 +1,7 @@
 """The learned segmenter's IoU on held-out generated scenarios, scored as ``aras perception`` scores (its
-``score_frame``): every label asked for, on approach frames of each scenario's first trials, per depth sensor."""
+``score_frame``): every label asked for, on approach frames of each scenario's first trials, per depth sensor.
+Also the recall at ``RECALL_M``: the share of hazards at least ``RECALL_ACROSS_M`` across, approached from that
+far, that segments of their label's kinds cover at least ``RECALL_COVER`` of."""
 
 from __future__ import annotations
 
@@ -10,12 +12,25 @@ from typing import Any
 import numpy as np
 
 from clients.sim.generate import HELD_OUT_SEEDS, generate_scenario
-from clients.sim.perception import LABELS, Perception, approach_frames, score_distractors, score_frame
+from clients.sim.perception import (
+    LABELS,
+    MIN_PIXELS,
+    Perception,
+    approach_frames,
+    label_kinds,
+    score_distractors,
+    score_frame,
+)
 from clients.sim.sensors import DepthModel, sensed_depth
-from service.backends.base import MetricDepth, Segmenter
+from clients.sim.world import truth_label
+from service.backends.base import MetricDepth, Segment, Segmenter
 
 NEAR_M = 20.0
 """The issue's IoU target holds at this distance and nearer."""
+RECALL_M = 20.0
+RECALL_ACROSS_M = 0.5
+RECALL_COVER = 0.25
+"""A hazard counts as found when this share of its visible pixels is segmented as its kind."""
 
 
 def held_out_iou(
@@ -31,7 +46,7 @@ def held_out_iou(
         raise ValueError(f"held-out seeds lie in {HELD_OUT_SEEDS}")
     report: dict[str, Any] = {"seeds": list(seeds), "trials": trials, "distances_m": list(distances_m)}
     for sensor in sensors:
-        scores = []
+        scores, recalls = [], []
         for seed in seeds:
             scenario = generate_scenario(seed)
             for index in range(min(trials, scenario.trials)):
@@ -45,8 +60,39 @@ def held_out_iou(
                     score = score_frame(frame, trial.world.hazards, perception, viewpoint.distance_m)
                     marks = score_distractors(frame, trial.world.distractors, perception)
                     scores.append(dataclasses.replace(score, distractors=marks))
-        report[sensor] = _summary(scores)
+                    hazard = trial.world.hazards[viewpoint.hazard]
+                    if viewpoint.distance_m == RECALL_M and 2 * max(hazard.semi_x, hazard.semi_y) >= RECALL_ACROSS_M:
+                        recalls.append(_found(frame.instances == viewpoint.hazard + 1, truth_label(hazard), found))
+        report[sensor] = {**_summary(scores), "recall_20m": _recall(recalls)}
     return report
+
+
+def _found(truth: np.ndarray, label: str, segments: Sequence[Segment]) -> tuple[str, bool] | None:
+    """(label, found) of a hazard's visible pixels ``truth``; None when too few are visible to score."""
+    visible = int(truth.sum())
+    if visible < MIN_PIXELS:
+        return None
+    kinds = label_kinds(label)
+    covered = np.zeros_like(truth)
+    for segment in segments:
+        named = label_kinds(segment.label)
+        if named and named <= kinds:
+            covered |= segment.mask
+    return label, int((covered & truth).sum()) >= RECALL_COVER * visible
+
+
+def _recall(found: list[tuple[str, bool] | None]) -> dict[str, Any]:
+    scored = [item for item in found if item is not None]
+    by_label = {label: [hit for name, hit in scored if name == label] for label in LABELS}
+    return {
+        "hazards": len(scored),
+        "recall": _mean([float(hit) for _, hit in scored]),
+        "labels": {
+            label: {"hazards": len(hits), "recall": _mean([float(hit) for hit in hits])}
+            for label, hits in by_label.items()
+            if hits
+        },
+    }
 
 
 def _mean(values: list[float]) -> float | None:
