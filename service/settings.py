@@ -72,9 +72,10 @@ class Settings(BaseSettings):
     openai_timeout_s: float = Field(20.0, gt=0.0, le=600.0)
     openai_max_side: int = Field(768, ge=64, le=4096)
     """Longest side the frame is resized to before it is sent: image tokens dominate a VLM's latency."""
-    segmenter: Literal["classical", "learned", "grounded-sam"] = "classical"
-    """``classical``: the embedded classical-CV rules; ``learned``: the small network trained on simulated frames
-    only (service/backends/learned.py); ``grounded-sam``: Grounding DINO + SAM from local checkpoints."""
+    segmenter: Literal["classical", "learned", "grounded-sam"] = "learned"
+    """``learned``: the small network of our own, trained on simulated frames only, shipped with its weights
+    (service/backends/learned.py; it beat the classical rules on the held-out benchmark); ``classical``: the
+    classical-CV rules; ``grounded-sam``: Grounding DINO + SAM from local checkpoints."""
     segmenter_weights: str | None = None
     """A weights file for ``learned`` (``aras train segmenter``); default: the shipped one. Checked when the workers
     load: weights that do not load or have other classes keep /readyz at 503, and the log names the file."""

@@ -1,9 +1,11 @@
 """``aras tour``: start the service, exercise /reason, /riskmap and /plan on a sample frame, print what came back.
 
 The frame is a ray-cast road with one 8 cm pothole 11 m ahead in the lane, sent with its metric depth, while the
-bike rides at 18 km/h. The embedded defaults answer: heuristic-cv and classical-cv are classical computer
-vision, not a VLM. The three planning set-ups of the paper are compared: the full risk map, the map without the
-contextual term (mode no-vlm), and plain DWA (no map). The colour heat view is written next to the output.
+bike rides at 18 km/h. It is drawn by ``service.synthetic`` for the classical cues, so the tour's service runs the
+classical segmenter (classical-cv) under the embedded rules (heuristic-cv), neither of them a VLM: the default
+learned segmenter, trained on the simulator's frames only, reads this plainer drawing as gravel and a sign. The
+three planning set-ups of the paper are compared: the full risk map, the map without the contextual term (mode
+no-vlm), and plain DWA (no map). The colour heat view is written next to the output.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ def run_demo(api_key: str) -> dict[str, Any]:
 
     headers = {"Authorization": f"Bearer {api_key}"}
     with (
-        serving_in_thread(create_app(Settings(api_keys=api_key))) as url,
+        serving_in_thread(create_app(Settings(api_keys=api_key, segmenter="classical"))) as url,
         httpx.Client(base_url=url, timeout=60.0, headers=headers) as client,
     ):
         reason_form = {"speed": form["speed"], "lean": form["lean"]}

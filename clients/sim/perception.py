@@ -45,6 +45,7 @@ from clients.sim.world import Distractor, Hazard, truth_label
 from service.backends.base import MetricDepth, Reasoning, Segment, Segmenter
 from service.backends.classical import ClassicalSegmenter, cue_kinds
 from service.backends.heuristic import HeuristicReasoner
+from service.backends.learned import LearnedSegmenter
 from service.backends.road_surface import off_road_mask
 from service.engine import build_local_reasoner, build_remote_reasoner, build_segmenter
 from service.serving.riskmap import DEFAULT_VOCABULARY
@@ -356,12 +357,14 @@ def _label_summary(label: str, scores: Sequence[FrameScore], distances_m: Sequen
 def _notes(backends: Backends) -> list[str]:
     notes = []
     if backends.reasoner_model == HeuristicReasoner.model:
-        notes.append(f"reasoner {HeuristicReasoner.model}: the embedded default, classical computer vision, not a VLM")
+        notes.append(f"reasoner {HeuristicReasoner.model}: the embedded fixed rules, not a VLM")
     if backends.segmenter.name == ClassicalSegmenter.name:
         notes.append(
-            f"segmenter {ClassicalSegmenter.name}: the embedded default, classical computer vision (not a learned "
-            "model); it has no sign detector"
+            f"segmenter {ClassicalSegmenter.name}: classical computer vision (not a learned model); it has no sign "
+            "detector"
         )
+    if backends.segmenter.name == LearnedSegmenter.name:
+        notes.append(f"segmenter {LearnedSegmenter.name}: the embedded default, a small network of our own, not a VLM")
     return notes
 
 

@@ -45,6 +45,7 @@ def live_server() -> Iterator[LiveServer]:
     """The service as deployed: keys set (``API_KEY``, and ``FEED_KEY`` to publish)."""
     settings = Settings(
         devices="cpu,cpu",
+        segmenter="classical",  # the frames of service/synthetic.py are drawn for the classical cues
         max_body_bytes=2 * 1024 * 1024,
         max_image_pixels=4_000_000,
         api_keys=API_KEY,

@@ -33,6 +33,7 @@ def service(stub: Stub) -> Iterator[tuple[httpx.Client, object]]:
         openai_timeout_s=5.0,
         reason_wait_ms=0.0,
         devices="cpu",
+        segmenter="classical",  # the frames of service/synthetic.py are drawn for the classical cues
     )
     app = create_app(settings)
     with serving_in_thread(app) as url, httpx.Client(base_url=url, timeout=30) as client:

@@ -33,7 +33,7 @@ def _job(depth: np.ndarray | None = None, intrinsics=SCENE.intrinsics, labels=("
 
 @pytest.fixture(scope="module")
 def engine() -> DeviceEngine:
-    return DeviceEngine("cpu", Settings())
+    return DeviceEngine("cpu", Settings(segmenter="classical"))  # SCENE is drawn for the classical cues
 
 
 def test_an_estimated_metric_depth_measures_the_pothole(engine: DeviceEngine):
@@ -111,5 +111,5 @@ def test_pixels_off_the_road_cost_the_off_road_weight_and_the_hazard_stays_deare
 
 def test_the_road_surface_can_be_switched_off():
     job = RiskmapJob(_with_a_verge(FRAME), [], FusionWeights(), None, None)
-    (outcome,) = DeviceEngine("cpu", Settings(road_surface="none")).riskmap([job])
+    (outcome,) = DeviceEngine("cpu", Settings(road_surface="none", segmenter="classical")).riskmap([job])
     assert outcome.road is None and not outcome.cost.any()

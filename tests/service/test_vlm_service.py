@@ -17,7 +17,9 @@ def _post(client: httpx.Client, path: str, sample: Sample, **fields: str) -> htt
 
 
 def test_the_vlm_answers_reason_and_riskmap_and_its_failures_degrade(stub: Stub, sample: Sample):
-    settings = Settings(reasoner="openai", openai_base_url=stub.url, openai_model=MODEL, openai_timeout_s=2.0)
+    settings = Settings(
+        reasoner="openai", openai_base_url=stub.url, openai_model=MODEL, openai_timeout_s=2.0, segmenter="classical"
+    )
     with serving_in_thread(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
         stub.script.append(
             answer(

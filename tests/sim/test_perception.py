@@ -26,6 +26,7 @@ from clients.sim.perception import (
 from clients.sim.scenario import Scenario, load_scenario
 from clients.sim.triptych import triptych
 from service.backends.base import MetricDepth, ReasonedHazard, Reasoning, Segment
+from service.backends.learned import LearnedSegmenter
 from service.bench.vlm_stub import MODEL, Stub, answer, stub_app
 from service.cli import main
 from service.server import serving_in_thread
@@ -84,7 +85,7 @@ def test_the_embedded_defaults_find_the_pothole_near_and_the_counts_add_up(tiny,
     assert main(["perception", "--scenarios", str(tiny), "--json", "--out", str(tmp_path / "out")]) == 0
     report = json.loads(capsys.readouterr().out)
     assert json.loads((tmp_path / "out" / "perception.json").read_text()) == report
-    assert (report["reasoner"], report["segmenter"]) == ("heuristic-cv", "classical-cv")
+    assert (report["reasoner"], report["segmenter"]) == ("heuristic-cv", LearnedSegmenter.name)
     assert "not a VLM" in " ".join(report["notes"]) and "not a VLM" in perception_table(report)
     assert report["frames"] == len(DISTANCES_M)  # --trials 5 capped at the scenario's one trial, one hazard
     pothole = report["labels"]["pothole"]
