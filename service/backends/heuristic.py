@@ -1,7 +1,7 @@
-"""The embedded default reasoner: classical computer-vision cues and fixed risk rules, offline and deterministic.
+"""The embedded default reasoner: fixed risk rules on the hazards a finder found, offline and deterministic.
 
 It stands in for the VLM stage when no model is configured and is not a VLM: it neither reads the scene nor
-reasons about it, it scores what ``find_cues`` finds with the rules below (all risks clipped to [0, 1]).
+reasons about it, it scores what its finder (below) finds with the rules below (all risks clipped to [0, 1]).
 
 * pothole: 0.30 + 0.40·strength, plus 0.30·min(speed / 20 m/s, 1): a hole hits harder the faster it is met;
 * puddle: 0.20 + 0.40·strength, plus 0.40·min(|lean| / 45°, 1): water costs grip, most when leaned over;
@@ -34,7 +34,7 @@ from service.backends.classical import cue_kinds
 from service.backends.cues import Cue, cue_of, find_cues
 from service.core.errors import require_finite
 
-_NOT_A_VLM = "Classical computer-vision rule, not a VLM."
+_NOT_A_VLM = "A fixed rule, not a VLM."
 _FULL_SPEED = 20.0
 """m/s (72 km/h) at which the speed term saturates."""
 _FULL_LEAN = math.radians(45.0)
@@ -115,7 +115,8 @@ def rules_version(on_segmenter: bool) -> str:
 
 
 class HeuristicReasoner:
-    """Reasoner protocol on classical computer vision (``find_cues`` + fixed rules): not a VLM, and stateless."""
+    """Reasoner protocol on fixed rules over a CueSource's regions (the classical cues by default): not a VLM, and
+    stateless."""
 
     model = "heuristic-cv"
 
