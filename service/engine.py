@@ -238,7 +238,7 @@ class DeviceEngine:
         """Each job's non-empty segments to fuse, each with its contextual risk: the client's own masks with their
         hazards' risks, or the segmenter's for the hazards' labels and ``also_look_for``, priced by label. The
         segmenter gets the jobs it is asked for in one batch (``segment_all``)."""
-        requests = {}
+        requests: dict[int, SegmentRequest] = {}
         for index, (job, depth) in enumerate(jobs):
             if job.segments is None:
                 named = {hazard.label.lower() for hazard in job.hazards}
