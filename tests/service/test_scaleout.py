@@ -92,6 +92,7 @@ def start_replica(log: Path, redis_url: str, vlm_url: str) -> Replica:
         ARAS_OPENAI_BASE_URL=vlm_url,
         ARAS_OPENAI_MODEL=MODEL,
         ARAS_OPENAI_TIMEOUT_S="30",
+        ARAS_SEGMENTER="classical",  # the frames of service/synthetic.py are drawn for the classical cues
         ARAS_REQUEST_TIMEOUT_S="30",
         ARAS_LOG_LEVEL="info",
     )
