@@ -70,9 +70,5 @@ def sim_sample(scenario: Scenario, renderer: Renderer, index: int, size: tuple[i
     sensor = DEPTH_MODELS[int(rng.integers(len(DEPTH_MODELS)))]
     depth = sensed_depth(sensor, frame.depth, frame.image, trial.intrinsics.fx, rng)
     labels = model_labels(class_map(frame.instances, world.hazards), size)
-    return Sample(
-        model_inputs(
-            frame.image, height_above_plane(None if depth is None else MetricDepth(depth, frame.intrinsics)), size
-        ),
-        labels,
-    )
+    metric = None if depth is None else MetricDepth(depth, frame.intrinsics)
+    return Sample(model_inputs(frame.image, height_above_plane(metric), size), labels)
