@@ -234,6 +234,17 @@ def score_distractors(
     return scores
 
 
+def segmented_as(
+    segment_kinds: Sequence[tuple[np.ndarray, frozenset[str]]], kinds: frozenset[str], shape: tuple[int, ...]
+) -> np.ndarray:
+    """The pixels of the (mask, kinds named) segments that name only ``kinds``: what was segmented as them."""
+    predicted = np.zeros(shape, dtype=bool)
+    for mask, named in segment_kinds:
+        if named and named <= kinds:
+            predicted |= mask
+    return predicted
+
+
 def score_frame(frame: Frame, hazards: Sequence[Hazard], perception: Perception, distance_m: float) -> FrameScore:
     """One frame's ground truth against what was perceived in it (module docstring: Scoring)."""
     counts = np.bincount(frame.instances.ravel().astype(np.int64), minlength=len(hazards) + 1)
@@ -251,11 +262,7 @@ def score_frame(frame: Frame, hazards: Sequence[Hazard], perception: Perception,
         for other, mask in truth.items():
             if other != label and label_kinds(other) & kinds:
                 ignored |= mask
-        predicted = np.zeros(frame.instances.shape, dtype=bool)
-        for mask, named in segment_kinds:
-            if named and named <= kinds:
-                predicted |= mask
-        predicted &= ~ignored
+        predicted = segmented_as(segment_kinds, kinds, frame.instances.shape) & ~ignored
         if label in truth:
             iou[label] = float((predicted & truth[label]).sum() / (predicted | truth[label]).sum())
         else:

@@ -20,6 +20,7 @@ from clients.sim.perception import (
     label_kinds,
     score_distractors,
     score_frame,
+    segmented_as,
 )
 from clients.sim.sensors import DepthModel, sensed_depth
 from clients.sim.world import truth_label
@@ -72,12 +73,7 @@ def _found(truth: np.ndarray, label: str, segments: Sequence[Segment]) -> tuple[
     visible = int(truth.sum())
     if visible < MIN_PIXELS:
         return None
-    kinds = label_kinds(label)
-    covered = np.zeros_like(truth)
-    for segment in segments:
-        named = label_kinds(segment.label)
-        if named and named <= kinds:
-            covered |= segment.mask
+    covered = segmented_as([(s.mask, label_kinds(s.label)) for s in segments], label_kinds(label), truth.shape)
     return label, int((covered & truth).sum()) >= RECALL_COVER * visible
 
 

@@ -42,7 +42,7 @@ horizon, sky where no road hazard lies; the rows the window gives the network in
 where a hazard 20 m ahead is a few pixels tall. Signs and cones 20 m ahead stand well below the window's top (a
 bike leaned far over tilts the horizon, and the window's top corner on the low side then cuts the ground far off
 on that side). Measured on held-out seeds 10000-10009 against the whole frame at 192×112: IoU at 20 m or nearer
-up for every class (README)."""
+up for every class (docs/SEGMENTER.md)."""
 HEIGHT_SCALE_M = 0.1
 HEIGHT_CLIP = (-2.0, 3.0)
 FORMAT = "aras-segnet-1"
