@@ -152,6 +152,8 @@ class RiskmapOutcome:
     """What the map marks off the road surface; None when the road's edges are not looked for."""
     memory: HazardMemory | None = None
     """The stream's memory with this map fused in, where the job asked for it."""
+    row_scale: float = 1.0
+    """The segmenter's rows per frame row (``Segmenter.row_scale``); 1 for the client's own masks."""
 
 
 @dataclass(frozen=True)
@@ -303,4 +305,5 @@ class DeviceEngine:
             else standing_obstacles(depth.geometry, [(segment.label, segment.mask) for segment in segments]),
             road=road,
             memory=memory,
+            row_scale=1.0 if job.segments is not None else self.segmenter.row_scale((height, width)),
         )

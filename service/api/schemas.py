@@ -242,6 +242,11 @@ class PlannerOverrides(StrictModel):
     desired_speed: FiniteFloat | None = _within("desired_speed")
     obstacle_influence_m: FiniteFloat | None = _within("obstacle_influence_m")
     seed: int | None = _within("seed")
+    sight_speed: bool | None = Field(
+        None,
+        description="With a riskmap_id, hold the speed to the one from which the bike stops within the range the map "
+        "resolves (sight_limit in the answer); default true. Plain DWA is never held.",
+    )
     weights: Weights | None = None
 
 
@@ -320,6 +325,15 @@ PlanCost = create_model(
 """``total`` and one field per registered critic."""
 
 
+class SightLimitUsed(ResponseModel):
+    """How far ahead the map resolves a hazard 1 m long, and the speed from which the bike stops within that
+    (service/core/sight.py)."""
+
+    range_m: float
+    speed: float = Field(description="m/s.")
+    limits: bool = Field(description="Whether it is below the desired speed, so that the plan holds the bike to it.")
+
+
 class PlanResponse(ResponseModel):
     a: float = Field(description="Recommended acceleration, m/s².")
     delta_dot: float = Field(description="Recommended steering rate, rad/s (> 0 steers left).")
@@ -337,6 +351,9 @@ class PlanResponse(ResponseModel):
         None,
         description="null without a riskmap_id (plain DWA) or where standing obstacles close every way (the goal then "
         "pulls, as in plain DWA).",
+    )
+    sight_limit: SightLimitUsed | None = Field(
+        None, description="null without a riskmap_id (plain DWA) or with planner.sight_speed false."
     )
     latency_ms: float
 

@@ -73,6 +73,11 @@ class Segmenter(Protocol):
         request has it, is the frame's geometry; a segmenter that works on appearance alone ignores it."""
         ...
 
+    def row_scale(self, frame_shape: tuple[int, int]) -> float:
+        """Rows of the segmenter's own input per row of a frame of ``frame_shape`` (height, width), at most 1: how
+        finely it looks, which bounds how far ahead it resolves a hazard (``service/core/sight.py``)."""
+        ...
+
 
 @dataclass(frozen=True)
 class SegmentRequest:

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from service.backends.base import MetricDepth, Segment
-from service.backends.cues import KINDS, Cue, find_cues
+from service.backends.cues import KINDS, Cue, find_cues, surface_scale
 from service.backends.relief import find_depressions
 
 # Phrases a reasoner may use for the cue kinds. A water-filled pothole can look like either, so it gets both.
@@ -56,6 +56,10 @@ class ClassicalSegmenter:
             for kind, mask, strength in regions
             if kind in kinds
         ]
+
+    def row_scale(self, frame_shape: tuple[int, int]) -> float:
+        """The surface rules' scale (``cues._SURFACE_WIDTH``), where puddles and gravel are looked for."""
+        return surface_scale(frame_shape[1])
 
 
 CONE_MIN_FACE_M2 = 0.02

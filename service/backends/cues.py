@@ -139,6 +139,11 @@ def find_cues(frame: np.ndarray, cone_min_pixels: int | None = None, potholes: b
     return [cue_of(kind, _resize_mask(mask, height, width), strength) for kind, mask, strength in findings]
 
 
+def surface_scale(width: int) -> float:
+    """The brightness and colour rules' pixels per frame pixel, for a frame ``width`` px wide (``_at_most``)."""
+    return min(1.0, _SURFACE_WIDTH / width)
+
+
 def _at_most(image: np.ndarray, width: int) -> np.ndarray:
     """``image`` shrunk (by area) to ``width`` px wide if it is wider."""
     height, own_width = image.shape[:2]

@@ -14,6 +14,8 @@ from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor, Sam
 from service.backends.base import MetricDepth, Segment
 from service.backends.local_models import load_local, load_model
 
+GDINO_SHORT_SIDE = 800
+"""Grounding DINO's image processor's default size (its short side, px)."""
 _SPECIAL_TOKEN = re.compile(r"\[[^\]]*\]")
 """WordPiece specials such as [SEP], which a detected phrase can carry; never words of a label."""
 _WORD = re.compile(r"[a-z0-9]+")
@@ -87,6 +89,10 @@ class GroundedSamSegmenter:
             confidence = max((detections[index].score for index in hits), default=0.0)
             segments.append(Segment(label=label, mask=masks[hits].any(axis=0), confidence=confidence))
         return segments
+
+    def row_scale(self, frame_shape: tuple[int, int]) -> float:
+        """Grounding DINO's processor brings a frame's short side to 800 px: frames up to that are seen whole."""
+        return min(1.0, GDINO_SHORT_SIDE / min(frame_shape))
 
     @torch.inference_mode()
     def _detect(self, image: np.ndarray, labels: list[str]) -> list[_Detection]:

@@ -78,6 +78,11 @@ class LearnedSegmenter:
     def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
         return self.segment_batch([SegmentRequest(frame, labels, depth)])[0]
 
+    def row_scale(self, frame_shape: tuple[int, int]) -> float:
+        """The network's input rows over the frame's rows in its input window."""
+        window = input_rows(frame_shape[0], self.input_top)
+        return min(1.0, self.input_size[1] / max(window.stop - window.start, 1))
+
     def segment_batch(self, requests: Sequence[SegmentRequest]) -> list[list[Segment]]:
         wanted = [claim_classes(request.labels) for request in requests]
         asked = [index for index, classes in enumerate(wanted) if classes]

@@ -22,7 +22,7 @@ import torch
 from service.bench.reference import reference_score
 from service.core.camera import CameraMount, Intrinsics, extrinsics_from_mount
 from service.core.fusion import Hazard, fuse_risk_map
-from service.core.planner import BikeState, Planner, PlannerConfig, PlanRequest
+from service.core.planner import BikeState, Planner, PlannerConfig, PlanRequest, held_speed, sight_limit
 
 WIDTH, HEIGHT = 640, 360
 CASES = ((21, 21), (40, 50), (100, 100))
@@ -127,10 +127,11 @@ def run_planner_benchmark(device: str = "cpu", repeats: int = 30) -> dict[str, o
     reference_cpu = PlanRequest(state, 60.0, 0.0, intrinsics, extrinsics, risk.cpu(), config=reference_request.config)
     accel, steer_rate = planner.candidate_controls([reference_request])
     controls = list(zip(accel[0, :-1].tolist(), steer_rate[0, :-1].tolist()))
+    v_max = held_speed(reference_cpu, sight_limit(reference_cpu, planner.bike))
 
     def reference_run() -> None:
         for a, rate in controls:
-            reference_score(planner.bike, reference_cpu, a, rate)
+            reference_score(planner.bike, reference_cpu, a, rate, v_max)
 
     reference_ms = _median_ms(reference_run, max(3, repeats // 10), lambda: None)
     reference_us = reference_ms * 1e3 / len(controls)

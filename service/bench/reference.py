@@ -45,9 +45,13 @@ def _project(K: np.ndarray, T_cw: np.ndarray, x: float, y: float) -> tuple[float
     return K[0, 0] * cam_x / cam_z + K[0, 2], K[1, 1] * cam_y / cam_z + K[1, 2]
 
 
-def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_rate: float) -> ReferenceScore:
-    """Simulate and score one rollout of constant ``(accel, steer_rate)``."""
+def reference_score(
+    bike: BikeParams, request: PlanRequest, accel: float, steer_rate: float, desired_speed: float | None = None
+) -> ReferenceScore:
+    """Simulate and score one rollout of constant ``(accel, steer_rate)``; ``desired_speed``: the v_max the planner
+    holds the request to (``planner.held_speed``), where it is not the request's own."""
     config, state = request.config, request.state
+    v_max = config.desired_speed if desired_speed is None else desired_speed
     K, T_cw = request.intrinsics.matrix(), np.asarray(request.extrinsics.matrix)
     cost_map = None if request.risk_map is None else request.risk_map.detach().cpu().numpy()
     lean_gain = 1.0 / (GRAVITY * bike.wheelbase)
@@ -91,7 +95,7 @@ def reference_score(bike: BikeParams, request: PlanRequest, accel: float, steer_
 
     terms = {
         "goal": math.hypot(x - request.goal_x, y - request.goal_y),
-        "speed": config.desired_speed - speed,
+        "speed": v_max - speed,
         "risk": risk_sum / config.steps,
         "lean": max_abs_lean / bike.max_lean,
         "obstacle": 0.0 if math.isinf(closest) else max(0.0, 1.0 - max(closest, 0.0) / config.obstacle_influence_m),

@@ -21,7 +21,8 @@ from service.observability import Metrics, cache_counters
 
 _ID = re.compile(r"[0-9a-f]{32}")
 _HEADER_LENGTH = struct.Struct(">I")
-_FORMAT = 2
+_FORMAT = 3
+"""3: the perception's row scale in the header."""
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,8 @@ class StoredRiskMap:
     """Standing hazards in the frame's camera frame, which /plan turns into obstacles."""
     memory: HazardMemory | None = None
     """The stream's hazard memory with this frame fused in, which /plan reads beside the frame's map."""
+    row_scale: float = 1.0
+    """The perception's rows per frame row, for the range the map resolves (``service/core/sight.py``)."""
 
 
 def serialize(record: StoredRiskMap) -> bytes:
@@ -53,6 +56,7 @@ def serialize(record: StoredRiskMap) -> bytes:
             "max_cost": float(record.max_cost),
             "meta": record.meta,
             "obstacles": [asdict(obstacle) for obstacle in record.obstacles],
+            "row_scale": record.row_scale,
             "cost_bytes": len(payload),
             "memory_bytes": len(memory),
             "image_bytes": len(record.frame_image),
@@ -81,6 +85,7 @@ def deserialize(blob: bytes) -> StoredRiskMap:
         meta=header["meta"],
         obstacles=tuple(StandingObstacle(**obstacle) for obstacle in header["obstacles"]),
         memory=deserialize_memory(view[cost_end:memory_end]) if header["memory_bytes"] else None,
+        row_scale=header["row_scale"],
     )
 
 

@@ -40,6 +40,7 @@ from service.core.risk_sampling import (
     grid_homography,
     sample_body_risk,
 )
+from service.core.sight import SightLimit, resolved_range_m, stopping_speed
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,9 @@ class PlannerConfig:
     """The paper's v_max (m/s): 50 km/h, a town road."""
     obstacle_influence_m: float = 2.0
     seed: int = 0
+    sight_speed: bool = True
+    """With a risk map, hold the speed to the one from which the bike stops within the range the map resolves
+    (``service/core/sight.py``); plain DWA never is."""
     weights: CostWeights = field(default_factory=CostWeights)
 
     def __post_init__(self) -> None:
@@ -206,6 +210,9 @@ class PlanRequest:
     committed: np.ndarray | None = None
     """(P, 2) the centreline of the corridor this request's stream follows, if any: it is kept unless a clearly
     better one is found or it became infeasible (``corridor.choose``)."""
+    row_scale: float = 1.0
+    """Rows of the perception's own input per row of ``risk_map`` (at most 1): how finely the map was looked at,
+    for the range it resolves (``service/core/sight.py``)."""
 
     def __post_init__(self) -> None:
         require_finite("goal.x", self.goal_x)
@@ -226,6 +233,8 @@ class PlanRequest:
                 raise InputError("riskmap", "must contain only finite costs")
         if self.memory is not None and self.risk_map is None:
             raise InputError("riskmap_id", "a hazard memory is read beside a risk map, never alone")
+        if not 0.0 < require_finite("row_scale", self.row_scale) <= 1.0:
+            raise InputError("row_scale", f"must lie in (0, 1], got {self.row_scale:g}")
 
 
 @dataclass(frozen=True)
@@ -254,6 +263,8 @@ class PlanResult:
     corridor: Choice | None = None
     """The corridor the plan follows, and why that one; None without a risk map (plain DWA) or where standing
     obstacles close every way (the goal's pull then steers, as without a corridor)."""
+    sight: SightLimit | None = None
+    """The range the map resolves and the speed it allows; None for plain DWA or with ``sight_speed`` off."""
 
 
 class Planner:
@@ -302,7 +313,8 @@ class Planner:
         config = requests[0].config
         dtype, device = torch.float32, self.device
         start = self._start(requests)
-        accel, steer_rate = self.candidate_controls(requests)
+        sights = [sight_limit(request, self.bike) for request in requests]
+        accel, steer_rate = self.candidate_controls(requests, sights)
         rollouts = simulate(
             self.bike,
             start,
@@ -314,7 +326,7 @@ class Planner:
             config.steer_pulse_s or None,
         )
         choices = [self._corridor(r) for r in requests]
-        batch = self._batch(requests, start, rollouts, steer_rate, choices)
+        batch = self._batch(requests, start, rollouts, steer_rate, choices, sights)
         weights = [
             torch.tensor([getattr(r.config.weights, c.name) for r in requests], dtype=dtype, device=device)
             for c in self.critics
@@ -332,7 +344,7 @@ class Planner:
         chosen = torch.where(any_feasible, best, fallback)
         braking = _braking_for_hazard(accel, batch.peak_risk, sampled, chosen)
         return self._results(
-            requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen, choices, braking
+            requests, accel, steer_rate, rollouts, weights, scores, total, sampled, chosen, choices, braking, sights
         )
 
     def _corridor(self, request: PlanRequest) -> Choice | None:
@@ -354,20 +366,25 @@ class Planner:
         states = [[r.state.x, r.state.y, r.state.yaw, r.state.v, r.state.steer] for r in requests]
         return torch.tensor(states, dtype=torch.float32, device=self.device)
 
-    def candidate_controls(self, requests: Sequence[PlanRequest]) -> tuple[torch.Tensor, torch.Tensor]:
+    def candidate_controls(
+        self, requests: Sequence[PlanRequest], sights: Sequence[SightLimit | None] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The sampled ``(a, δ̇)`` of requests sharing a layout, ``(B, R + 1)`` each: the grid over the dynamic
         window, the random samples, then the brake-straight fallback.
 
         The window is what the bike can reach from its state: accelerations that keep the speed within
         ``[0, v_max]`` over the horizon (within the brake and throttle limits), and steering rates within the
-        rider's limit and the one that keeps the lean rate in bounds at the current speed.
+        rider's limit and the one that keeps the lean rate in bounds at the current speed. ``v_max`` is the
+        request's desired speed, or its ``sight_limit`` where that is lower (``sights``: already computed).
         """
         start = self._start(requests)
         config = requests[0].config
         dtype, device, bike = start.dtype, start.device, self.bike
         horizon = config.steps * config.dt
         speed, steer = start[:, 3], start[:, 4]
-        desired = torch.tensor([r.config.desired_speed for r in requests], dtype=dtype, device=device)
+        if sights is None:
+            sights = [sight_limit(request, bike) for request in requests]
+        desired = torch.tensor(_desired_speeds(requests, sights), dtype=dtype, device=device)
         accel_low = torch.clamp(-speed / horizon, min=-bike.max_brake)
         accel_high = ((desired - speed) / horizon).clamp(-bike.max_brake, bike.max_accel).maximum(accel_low)
         rate_limit = bike.steer_rate_limit(speed)
@@ -411,6 +428,7 @@ class Planner:
         rollouts: Rollouts,
         steer_rate: torch.Tensor,
         choices: Sequence[Choice | None],
+        sights: Sequence[SightLimit | None],
     ) -> RolloutBatch:
         dtype, device = torch.float32, self.device
         waypoint_risk = None
@@ -428,7 +446,7 @@ class Planner:
             rollouts=rollouts,
             bike=self.bike,
             goal=torch.tensor([[r.goal_x, r.goal_y] for r in requests], dtype=dtype, device=device),
-            desired_speed=torch.tensor([[r.config.desired_speed] for r in requests], dtype=dtype, device=device),
+            desired_speed=torch.tensor(_desired_speeds(requests, sights), dtype=dtype, device=device)[:, None],
             waypoint_risk=waypoint_risk,
             obstacles=obstacles,
             obstacle_valid=obstacle_valid,
@@ -541,6 +559,7 @@ class Planner:
         chosen: torch.Tensor,
         choices: Sequence[Choice | None],
         braking: torch.Tensor,
+        sights: Sequence[SightLimit | None],
     ) -> list[PlanResult]:
         rows = torch.arange(len(requests), device=chosen.device)
         # One transfer off the device for the whole batch.
@@ -559,7 +578,7 @@ class Planner:
         )
         names = [critic.name for critic in self.critics]
         results = []
-        for b, (request, choice) in enumerate(zip(requests, choices)):
+        for b, (request, choice, sight) in enumerate(zip(requests, choices, sights)):
             feasible_count = int(feasible_c[b])
             terms = dict(zip(names, terms_c[b].tolist()))
             cost = {"total": float(total_c[b])}
@@ -575,8 +594,9 @@ class Planner:
                     feasible=feasible_count > 0,
                     feasible_rollouts=feasible_count,
                     rollouts=request.config.rollouts,
-                    message=_message(feasible_count, bool(braking_c[b]), trajectory[-1].v),
+                    message=_message(feasible_count, bool(braking_c[b]), trajectory[-1].v, sight),
                     corridor=choice,
+                    sight=sight,
                 )
             )
         return results
@@ -603,15 +623,45 @@ def _braking_for_hazard(
     return (accel[rows, chosen] <= -BRAKING_MIN_DECEL) & ~clear_at_speed
 
 
-def _message(feasible_count: int, braking_for_hazard: bool, final_speed: float) -> str:
+def sight_limit(request: PlanRequest, bike: BikeParams) -> SightLimit | None:
+    """The range the request's map resolves straight ahead and the speed from which the bike stops within it at its
+    braking limit (``service/core/sight.py``); None for plain DWA or with ``sight_speed`` off."""
+    if request.risk_map is None or not request.config.sight_speed:
+        return None
+    state = request.state
+    height, width = request.risk_map.shape
+    range_m = resolved_range_m(
+        request.intrinsics, request.extrinsics, (state.x, state.y, state.yaw), (height, width), request.row_scale
+    )
+    speed = stopping_speed(range_m, bike.max_brake)
+    return SightLimit(range_m, speed, speed < request.config.desired_speed)
+
+
+def held_speed(request: PlanRequest, sight: SightLimit | None) -> float:
+    """The request's v_max: its desired speed, held to its ``sight_limit`` where that is lower."""
+    return request.config.desired_speed if sight is None else min(request.config.desired_speed, sight.speed)
+
+
+def _desired_speeds(requests: Sequence[PlanRequest], sights: Sequence[SightLimit | None]) -> list[float]:
+    return [held_speed(request, sight) for request, sight in zip(requests, sights)]
+
+
+def _message(feasible_count: int, braking_for_hazard: bool, final_speed: float, sight: SightLimit | None) -> str:
     if not feasible_count:
-        return "no feasible rollout: braking straight"
-    if braking_for_hazard:
-        return (
+        message = "no feasible rollout: braking straight"
+    elif braking_for_hazard:
+        message = (
             f"best of {feasible_count} feasible rollouts: braking to {final_speed:.1f} m/s, as every one that keeps "
             "its speed touches a hazard or its margin"
         )
-    return f"best of {feasible_count} feasible rollouts"
+    else:
+        message = f"best of {feasible_count} feasible rollouts"
+    if sight is not None and sight.limits:
+        message += (
+            f"; speed held to {sight.speed:.1f} m/s, from which the bike stops within the {sight.range_m:.0f} m "
+            "the map resolves"
+        )
+    return message
 
 
 def _unit_grid(count: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:

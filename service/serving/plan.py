@@ -48,12 +48,13 @@ async def plan(
     keeps the corridor it follows for the stream's next request."""
     risk_map = memory = None
     committed = None
+    row_scale = 1.0
     obstacles = tuple(obstacles)
     if riskmap_id is not None:
         stored = await services.riskmaps.get(riskmap_id)
         if stored is None:
             raise RiskMapNotFoundError(riskmap_id)
-        risk_map = stored.cost
+        risk_map, row_scale = stored.cost, stored.row_scale
         memory = None if stored.memory is None else stored.memory.grid
         # Standing hazards the map's frame saw, placed in the world through that frame's camera (the one given).
         obstacles += tuple(Obstacle(*standing.in_world(extrinsics)) for standing in stored.obstacles)
@@ -71,6 +72,7 @@ async def plan(
         memory=memory,
         route=route,
         committed=committed,
+        row_scale=row_scale,
     )
     result = await services.pool.submit("plan", request, deadline.remaining())
     if stream_id is not None and result.corridor is not None:

@@ -127,6 +127,7 @@ async def build_riskmap(services: Services, request: RiskmapInput, deadline: Dea
         meta=meta,
         obstacles=tuple(outcome.obstacles),
         memory=outcome.memory,
+        row_scale=outcome.row_scale,
     )
     if outcome.memory is not None:
         assert request.stream_id is not None  # a memory is fused only for a stream

@@ -6,7 +6,16 @@ import torch
 from service.bench.reference import reference_score
 from service.core.errors import InputError
 from service.core.fusion import FusionWeights, Hazard, fuse_risk_map
-from service.core.planner import BikeState, CostWeights, Obstacle, Planner, PlannerConfig, PlanRequest
+from service.core.planner import (
+    BikeState,
+    CostWeights,
+    Obstacle,
+    Planner,
+    PlannerConfig,
+    PlanRequest,
+    held_speed,
+    sight_limit,
+)
 from service.synthetic import Pothole, RoadScene, road_scene
 
 BLOB = Pothole(x=24.0, y=0.0, semi_x=1.0, semi_y=0.7, depth=0.08)
@@ -74,14 +83,15 @@ def test_costs_match_the_per_rollout_reference_loop(steer_rate: float | None):
     request = _request(_risk(), state=state, obstacles=obstacles, config=config)
     result = EXACT.plan(request)
     accel, steer_rate = EXACT.candidate_controls([request])
+    v_max = held_speed(request, sight_limit(request, PLANNER.bike))
     scores = [
-        reference_score(PLANNER.bike, request, a, r)
+        reference_score(PLANNER.bike, request, a, r, v_max)
         for a, r in zip(accel[0, :-1].tolist(), steer_rate[0, :-1].tolist())
     ]
     assert len(scores) == result.rollouts == 7 * 9 + 20
     best = min((s for s in scores if s.feasible), key=lambda s: s.total)
     assert result.cost["total"] == pytest.approx(best.total, rel=1e-4)
-    chosen = reference_score(PLANNER.bike, request, result.accel, result.steer_rate)
+    chosen = reference_score(PLANNER.bike, request, result.accel, result.steer_rate, v_max)
     for name, value in chosen.terms.items():
         assert result.terms[name] == pytest.approx(value, rel=1e-3, abs=1e-4), name
     assert result.feasible_rollouts == sum(s.feasible for s in scores)
@@ -203,4 +213,5 @@ def test_the_papers_mean_risk_alone_rides_into_a_closed_road():
 def test_a_plan_that_steers_clear_does_not_call_it_braking():
     result = PLANNER.plan(_request(_risk()))
     assert result.terms["peak_risk"] == 0.0
-    assert result.message == f"best of {result.feasible_rollouts} feasible rollouts"
+    assert result.message.startswith(f"best of {result.feasible_rollouts} feasible rollouts")
+    assert "braking" not in result.message

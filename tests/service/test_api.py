@@ -15,7 +15,10 @@ import numpy as np
 import pytest
 
 from service.app import create_app
+from service.backends.classical import ClassicalSegmenter
 from service.core.dynamics import BikeParams
+from service.core.planner import PlannerConfig
+from service.core.sight import resolved_range_m
 from service.imaging import decode_png16, encode_depth_png
 from service.server import serving_in_thread
 from service.settings import Settings
@@ -157,10 +160,18 @@ def test_plan_with_a_riskmap_id_returns_controls_within_the_bikes_limits(live_se
         assert -bike.max_brake - 1e-4 <= body["a"] <= bike.max_accel + 1e-4
         assert abs(body["delta_dot"]) <= bike.max_steer_rate + 1e-4
         assert body["feasible"] and body["rollouts"] == 441 and len(body["trajectory"]) == 30
-    # The map is the one planned against: its pothole, 12 m ahead on the path, weighs on the risk-aware plan only.
-    # (Whether that plan swerves is the planner's business, tested in tests/core; this close it does not.)
+    # The map is the one planned against: its pothole, 12 m ahead on the path, turns the risk-aware plan off plain
+    # DWA's straight line (how is the planner's business, tested in tests/core), and its range holds the speed.
     assert plain.json()["terms"]["risk"] == 0.0 and plain.json()["riskmap_id"] is None
-    assert risk_aware.json()["terms"]["risk"] > 0.0 and risk_aware.json()["riskmap_id"] == riskmap_id
+    assert plain.json()["delta_dot"] == 0.0 and plain.json()["sight_limit"] is None
+    assert risk_aware.json()["delta_dot"] != 0.0 and risk_aware.json()["riskmap_id"] == riskmap_id
+    assert 0.0 < risk_aware.json()["sight_limit"]["speed"] < PlannerConfig().desired_speed
+    # The range is the one the classical segmenter's scale gives, carried with the map from /riskmap to /plan.
+    shape = sample.scene.depth.shape
+    expected = resolved_range_m(
+        sample.scene.intrinsics, sample.scene.extrinsics, (0.0, 0.0, 0.0), shape, ClassicalSegmenter().row_scale(shape)
+    )
+    assert risk_aware.json()["sight_limit"]["range_m"] == expected
 
     overridden = live_server.client.post(
         "/plan", json=_plan_body(sample, planner={"accel_samples": 5, "steer_rate_samples": 7, "weights": {"goal": 2}})

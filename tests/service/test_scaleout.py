@@ -188,7 +188,9 @@ def test_a_miss_on_one_replica_is_a_hit_on_the_other_and_risk_maps_plan_anywhere
         made_on_a = a.post("/riskmap", **form(sample, "shared-scene")).json()
         assert made_on_a["reason"]["cached"] is True
         planned_on_b = b.post("/plan", json=plan_body(sample, made_on_a["riskmap_id"]))
-        assert planned_on_b.status_code == 200 and planned_on_b.json()["terms"]["risk"] > 0
+        # Planned on A's map: its pothole turns the plan off the straight line, and its range holds the speed.
+        assert planned_on_b.status_code == 200 and planned_on_b.json()["delta_dot"] != 0
+        assert planned_on_b.json()["sight_limit"]["range_m"] > 0
         assert b.get(f"/riskmap/{made_on_a['riskmap_id']}.png").status_code == 200
     assert len(vlm.stub.bodies) == 1
 

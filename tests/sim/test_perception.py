@@ -71,6 +71,9 @@ class TruthBackends:
     def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
         return [Segment(label, mask, 1.0) for label, mask in self._masks(frame)]
 
+    def row_scale(self, frame_shape: tuple[int, int]) -> float:
+        return 1.0  # the truth, at the frame's own resolution
+
     def backends(self) -> Backends:
         return Backends(self.name, self.reason, self)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 
 from fastapi import APIRouter
 from fastapi.responses import Response
@@ -15,6 +16,7 @@ from service.api.schemas import (
     PlanBody,
     PlanCost,
     PlanResponse,
+    SightLimitUsed,
     TrajectoryPoint,
     json_response,
 )
@@ -92,5 +94,6 @@ def plan_response(
         message=result.message,
         riskmap_id=riskmap_id,
         corridor=corridor,
+        sight_limit=None if result.sight is None else SightLimitUsed(**asdict(result.sight)),
         latency_ms=latency_ms,
     )
