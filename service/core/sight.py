@@ -75,7 +75,9 @@ def resolved_range_m(
 def _rows(
     intrinsics: Intrinsics, extrinsics: Extrinsics, x: float, y: float, ahead: np.ndarray, distances: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Image row, column and whether in front of the camera, of the ground points ``distances`` ahead."""
+    """Image row, column and whether in front of the camera, of the ground points ``distances`` ahead. The pinhole of
+    ``camera.project_points`` in numpy: for these few hundred points, on every /plan, torch's per-op overhead made
+    the range cost 340 µs against 56 (the same ranges on the benchmark's 50 cameras, three leans, three scales)."""
     ground = np.stack((x + distances * ahead[0], y + distances * ahead[1], np.zeros_like(distances)))
     camera = extrinsics.rotation @ ground + extrinsics.translation[:, None]
     depth = np.maximum(camera[2], 1e-6)
