@@ -65,7 +65,9 @@ class LearnedSegmenter:
         self.card = loaded.card
         self.input_size, self.input_top = loaded.input_size, loaded.input_top
         self.device = torch.device(device)
-        self.model = fused_for_inference(loaded.model).to(self.device)
+        # Channels-last (NHWC) weights and inputs: the same outputs, about a fifth less time on this CPU, whose
+        # convolutions are laid out for it (as cuDNN's are on a GPU).
+        self.model = fused_for_inference(loaded.model).to(self.device, memory_format=torch.channels_last)
 
     @torch.inference_mode()
     def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> np.ndarray:
@@ -73,7 +75,8 @@ class LearnedSegmenter:
         inputs = np.stack(
             [model_inputs(frame, height_above_plane(depth), self.input_size, self.input_top) for frame, depth in frames]
         )
-        return self.model(torch.from_numpy(inputs).to(self.device)).softmax(1).float().cpu().numpy()
+        batch = torch.from_numpy(inputs).to(self.device, memory_format=torch.channels_last)
+        return self.model(batch).softmax(1).float().cpu().numpy()
 
     def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
         return self.segment_batch([SegmentRequest(frame, labels, depth)])[0]
