@@ -315,7 +315,7 @@ class CorridorUsed(ResponseModel):
     reason: Literal["none", "kept", "new", "old infeasible"] = Field(
         description="none: the stream had no corridor (or no stream_id was given); kept: the stream's corridor, no "
         "clearly cheaper one found; new: a clearly cheaper one replaces it; old infeasible: the stream's ran into a "
-        "standing obstacle or lay behind the bike."
+        "standing obstacle, lay behind the bike, or touched a hazard where a clear way was found."
     )
 
 

@@ -6,7 +6,7 @@ line, out to ``HORIZON_S`` at the bike's speed (clamped to ``HORIZON_M``), and l
 profile (no lateral slope or curvature at either end) whose length keeps it within the lean limit (lateral
 acceleration ``g·tan φ_max``, the reference line's own bend counted) and the lean-rate limit at its speed. Dynamic
 programming over the stations finds the cheapest path from the bike's offset to the horizon. A station costs the
-risk under the whole footprint and its margin there, read from one footprint-inflated ground grid per request
+risk under the whole footprint and its margin there, read from a footprint-inflated ground grid made once a request
 (``GroundGrid.covering``; the road's edge is in the risk map as off-road cost), plus a small price per metre of
 distance from the reference line (and, where the horizon reaches the goal, from the goal there); a move costs a
 small price per metre of lateral change; a station within reach of a standing obstacle is infeasible.
@@ -17,7 +17,9 @@ few numpy passes, and prices any path the same way from one request to the next,
 (``choose``).
 
 The reference line is the request's route (world points in order: the road's centre line or the rider's intended
-line ahead), or without one the straight line from the bike towards the goal; offsets are > 0 to its left. The
+line ahead), or without one the straight line from the bike towards the goal; offsets are > 0 to its left. A route
+ends the horizon where it ends: the way beyond it is not known (a road's end, the map's edge), and a path priced
+there would be chosen for ground the bike will not ride. The
 bike's speed is held over the horizon: slowing only widens what it can do. Moves start and end laterally at rest,
 so the bike's own lateral motion at the start is not counted.
 """
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -34,7 +36,7 @@ import torch
 
 from service.core.camera import Extrinsics, Intrinsics
 from service.core.dynamics import GRAVITY, BikeParams
-from service.core.ground_grid import Footprint, GroundGrid, InflatedGrid, heading_bins
+from service.core.ground_grid import TOUCH_RISK, Footprint, GroundGrid, InflatedGrid, heading_bins
 
 HORIZON_S = 6.0
 HORIZON_M = (40.0, 80.0)
@@ -76,9 +78,11 @@ Reason = Literal["none", "kept", "new", "old infeasible"]
 
 
 class ReferenceLine:
-    """A polyline the offsets are measured from, extended straight past both ends; > 0 is to its left."""
+    """A polyline the offsets are measured from, extended straight past both ends; > 0 is to its left.
+    ``bounded``: the way ends at its last point (a route), so the lattice's horizon stops there."""
 
-    def __init__(self, points: np.ndarray) -> None:
+    def __init__(self, points: np.ndarray, bounded: bool = False) -> None:
+        self.bounded = bounded
         steps = np.diff(points, axis=0)
         keep = np.concatenate(([True], np.hypot(*steps.T) > 1e-6))  # repeated points have no direction
         self.points = points[keep]
@@ -96,11 +100,12 @@ class ReferenceLine:
         goal: tuple[float, float],
         yaw: float,
     ) -> ReferenceLine:
-        """The route; without one the line from ``start`` towards ``goal`` (along ``yaw`` when they coincide)."""
+        """The route, bounded at its end; without one the line from ``start`` towards ``goal`` (along ``yaw`` when
+        they coincide), unbounded."""
         if route is not None:
             points = np.asarray(route, dtype=np.float64)
             if np.hypot(*np.ptp(points, axis=0)) > 1e-6:
-                return cls(points)
+                return cls(points, bounded=True)
         ahead = np.subtract(goal, start)
         if np.hypot(*ahead) < 1e-6:
             ahead = np.array([math.cos(yaw), math.sin(yaw)])
@@ -157,6 +162,8 @@ class Lattice:
         s, d = reference.project(np.array([x]), np.array([y]))
         speed = max(speed, 1.0)
         length = float(np.clip(HORIZON_S * speed, *HORIZON_M))
+        if reference.bounded:  # at least one station ahead, where the bike is at (or past) the route's end
+            length = min(length, max(float(reference.lengths[-1] - s[0]), STATION_M))
         stations = float(s[0]) + np.arange(0.0, length + STATION_M / 2, STATION_M)
         offsets = np.arange(-OFFSET_RANGE_M, OFFSET_RANGE_M + OFFSET_STEP_M / 2, OFFSET_STEP_M)
         return cls(reference, stations, offsets, float(d[0]), speed)
@@ -203,6 +210,15 @@ def moves(lattice: Lattice, bike: BikeParams) -> list[Move]:
     return result
 
 
+@dataclass(frozen=True)
+class LatticeGrids:
+    """The request's one ground grid over the lattice, inflated twice: by the body's footprint and margin (what a
+    station costs), and by the body alone (whether a way touches a hazard)."""
+
+    priced: InflatedGrid
+    body: InflatedGrid
+
+
 def lattice_grid(
     lattice: Lattice,
     risk_map: torch.Tensor | np.ndarray,
@@ -210,16 +226,16 @@ def lattice_grid(
     extrinsics: Extrinsics,
     footprint: Footprint,
     memory: GroundGrid | None = None,
-) -> InflatedGrid:
-    """The request's one ground grid over the lattice (with the stream's hazard memory, where it has one),
-    inflated by the body's footprint and margin."""
+) -> LatticeGrids:
+    """The request's ground grid over the lattice (with the stream's hazard memory, where it has one), inflated."""
     x, y, yaw = lattice.nodes()
     x, y = torch.from_numpy(x), torch.from_numpy(y)
     heading = float(yaw[0, 0])
     grid = GroundGrid.covering(
         risk_map, intrinsics, extrinsics, x, y, heading, footprint.reach, memory, GRID_RESOLUTION_M
     )
-    return grid.inflated(footprint, *heading_bins(torch.from_numpy(yaw)))
+    bins = heading_bins(torch.from_numpy(yaw))
+    return LatticeGrids(grid.inflated(footprint, *bins), grid.inflated(replace(footprint, bands=()), *bins))
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,13 +265,13 @@ class LatticeCosts:
     def __init__(
         self,
         lattice: Lattice,
-        grid: InflatedGrid,
+        grids: LatticeGrids,
         obstacles: np.ndarray,
         half_width: float,
         goal: tuple[float, float],
     ) -> None:
         """``obstacles`` (O, 3): circles ``x, y, radius``; ``goal``: world x, y (``GOAL_COST``)."""
-        self.lattice, self.grid, self.obstacles, self.half_width = lattice, grid, obstacles, half_width
+        self.lattice, self.grids, self.obstacles, self.half_width = lattice, grids, obstacles, half_width
         goal_s, goal_d = lattice.reference.project(np.array([goal[0]]), np.array([goal[1]]))
         station = round((float(goal_s[0]) - lattice.stations[0]) / STATION_M)
         self.goal = (station, float(goal_d[0])) if 0 < station < len(lattice.stations) else None
@@ -267,7 +283,7 @@ class LatticeCosts:
         """The cost of being at ``(s, d)`` (stations along the first axis) for one station's length: risk, distance
         from the line and, at the goal's station, from the goal; inf within reach of a standing obstacle."""
         x, y, yaw = self.lattice.reference.to_world(s, d)
-        risk = self.grid.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw))).numpy()
+        risk = self.grids.priced.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw))).numpy()
         cost = (risk + REFERENCE_COST * np.abs(d)) * STATION_M
         if self.goal is not None:
             station, offset = self.goal
@@ -275,6 +291,13 @@ class LatticeCosts:
         for ox, oy, radius in self.obstacles:
             cost[np.hypot(x - ox, y - oy) < radius + self.half_width + OBSTACLE_CLEARANCE_M] = np.inf
         return cost
+
+    def touches(self, offsets: np.ndarray) -> bool:
+        """Whether a path with ``offsets`` at the lattice's stations has risk under the body (its margin not
+        counted: a narrow gap's ways all have some there) anywhere ahead of the bike's station."""
+        x, y, yaw = self.lattice.reference.to_world(self.lattice.stations[1:], offsets[1:])
+        risk = self.grids.body.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw)))
+        return bool((risk > TOUCH_RISK).any())
 
     def path_cost(self, offsets: np.ndarray) -> float:
         """The cost of a path with ``offsets`` at the lattice's stations, from the bike's own offset; inf where it
@@ -368,13 +391,16 @@ class Choice:
     corridor: Corridor
     reason: Reason
     """``none``: nothing was committed; ``kept``: the committed one, still as good; ``new``: a clearly cheaper one;
-    ``old infeasible``: the committed one now runs into a standing obstacle, or lies behind the bike."""
+    ``old infeasible``: the committed one now runs into a standing obstacle, lies behind the bike, or touches a hazard
+    where the cheapest way does not."""
 
 
 def choose(costs: LatticeCosts, move_set: Sequence[Move], committed: np.ndarray | None) -> Choice | None:
     """The corridor to follow: the cheapest, or the ``committed`` one (its centreline ``(P, 2)``, priced on this
     request's map) unless the cheapest is clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or the committed
-    one became infeasible."""
+    one became infeasible. Commitment is for choosing between clear ways: a committed way seen to touch a hazard is
+    left for a clear one however little cheaper (a way chosen before the hazard was mapped ran straight through a
+    pothole, kept because the way round, near the road's edge, was not that much cheaper)."""
     found = search(costs, move_set)
     if committed is None:
         return None if found is None else Choice(found, "none")
@@ -384,4 +410,6 @@ def choose(costs: LatticeCosts, move_set: Sequence[Move], committed: np.ndarray 
         return None if found is None else Choice(found, "old infeasible")
     if found is not None and found.cost < SWITCH_RATIO * old.cost - SWITCH_MARGIN:
         return Choice(found, "new")
+    if found is not None and costs.touches(old.offsets) and not costs.touches(found.offsets):
+        return Choice(found, "old infeasible")
     return Choice(old, "kept")

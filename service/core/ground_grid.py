@@ -28,6 +28,10 @@ DEFAULT_HEADING_BIN_RAD = math.radians(5.0)
 MAX_HEADING_BINS = 24
 
 
+TOUCH_RISK = 1e-3
+"""Risk under a footprint above which it touches a hazard (or, read with its margin bands, the hazard's margin)."""
+
+
 @dataclass(frozen=True)
 class Footprint:
     """The body's rectangle about its reference point, and soft bands along its sides."""

@@ -30,7 +30,7 @@ from service.core.corridor import (
 from service.core.critics import DEFAULT_CRITICS, CostWeights, Critic, RolloutBatch, Score
 from service.core.dynamics import BikeParams, Rollouts, simulate
 from service.core.errors import InputError, require_finite, require_finite_fields
-from service.core.ground_grid import DEFAULT_RESOLUTION_M, GroundGrid, heading_bins
+from service.core.ground_grid import DEFAULT_RESOLUTION_M, TOUCH_RISK, GroundGrid, heading_bins
 from service.core.ground_grid import Footprint as GridFootprint
 from service.core.risk_sampling import (
     MARGIN_WEIGHTS,
@@ -604,8 +604,6 @@ class Planner:
 
 BRAKING_MIN_DECEL = 0.5
 """m/s²: the least deceleration the answer calls braking (a gentler one is holding speed)."""
-TOUCH_RISK = 1e-3
-"""Peak risk above which a rollout touches a hazard (or its margin)."""
 
 
 def _braking_for_hazard(

@@ -37,12 +37,16 @@ def _wall(x: float, gaps: tuple[float, ...], width: float = 5.6) -> list[Pothole
 
 
 def _plan(
-    potholes: list[Pothole], speed: float = 8.0, goal: tuple[float, float] = (60.0, 0.0), **request: object
+    potholes: list[Pothole],
+    speed: float = 8.0,
+    goal: tuple[float, float] = (60.0, 0.0),
+    hazard_risk: float = 1.5,
+    **request: object,
 ) -> PlanResult:
     scene = road_scene(potholes)
     risk = np.zeros(scene.depth.shape, dtype=np.float32)
     for mask in scene.masks:
-        risk[mask] = 1.5
+        risk[mask] = hazard_risk
     return PLANNER.plan(
         PlanRequest(
             state=BikeState(x=0.0, y=0.0, yaw=0.0, v=speed, steer=0.0),
@@ -129,6 +133,19 @@ def test_on_a_bend_the_corridor_follows_the_route():
     assert points[-1, 1] > 10.0  # well round the bend, not straight on
 
 
+def test_the_horizon_ends_where_the_route_does():
+    # A wall but for a gap 2 m left, 30 m ahead: within the horizon at 8 m/s (48 m), beyond a route that ends at 20 m.
+    wall = _wall(30.0, (2.0,))
+    route = [(x, 0.0) for x in np.arange(-2.0, 20.1, 2.0)]
+    bounded = _plan(wall, route=route, goal=(18.0, 0.0))
+    points = bounded.corridor.corridor.points
+    assert points[-1, 0] == pytest.approx(20.0, abs=STATION_M)
+    assert np.abs(points[:, 1]).max() < 0.1  # nothing ahead on the route: the corridor keeps to its line
+    unbounded = _plan(wall, goal=(18.0, 0.0))  # the line towards the goal, without a route, runs on
+    assert unbounded.corridor.corridor.points[-1, 0] > 40.0
+    assert _offset_at(unbounded, 30.0) == pytest.approx(2.0, abs=IN_GAP_M)
+
+
 def _committed(result: PlanResult) -> np.ndarray:
     assert result.corridor is not None
     return result.corridor.corridor.points
@@ -155,6 +172,18 @@ def test_a_committed_corridor_into_a_wall_gives_way_to_a_clearly_cheaper_one():
     straight = np.stack((np.arange(0.0, 60.0), np.zeros(60)), axis=1)
     result = _plan(_wall(22.0, (2.0,)), committed=straight)
     assert result.corridor.reason == "new" and _offset_at(result, 22.0) == pytest.approx(2.0, abs=IN_GAP_M)
+
+
+def test_a_committed_corridor_that_touches_a_hazard_gives_way_to_a_clear_one_however_little_cheaper():
+    """A way committed before the hazard was mapped, straight through a low-risk pothole 4 m across: the way round
+    costs less, but not clearly (SWITCH_RATIO, SWITCH_MARGIN); commitment does not keep a way that touches."""
+    straight = np.stack((np.arange(0.0, 60.0), np.zeros(60)), axis=1)
+    wide = [Pothole(x=22.0, y=0.0, semi_x=0.5, semi_y=2.0, depth=0.06)]
+    result = _plan(wide, hazard_risk=0.5, committed=straight)
+    assert result.corridor.reason == "old infeasible"
+    assert abs(_offset_at(result, 22.0)) > 2.0 + BIKE.width / 2
+    kept = _plan(wide, hazard_risk=0.5, committed=straight + np.array([0.0, 2.6]))  # a clear way round is kept
+    assert kept.corridor.reason == "kept"
 
 
 def test_plain_dwa_answers_are_those_of_the_planner_without_the_corridor_critic():
