@@ -65,8 +65,8 @@ class LearnedSegmenter:
         self.card = loaded.card
         self.input_size, self.input_top = loaded.input_size, loaded.input_top
         self.device = torch.device(device)
-        # Channels-last (NHWC) weights and inputs: the same outputs, about a fifth less time on this CPU, whose
-        # convolutions are laid out for it (as cuDNN's are on a GPU).
+        # Channels-last (NHWC) weights and inputs: the same outputs, in about a tenth less time on this CPU (its
+        # convolution kernels are laid out for it, as cuDNN's are on a GPU).
         self.model = fused_for_inference(loaded.model).to(self.device, memory_format=torch.channels_last)
 
     @torch.inference_mode()

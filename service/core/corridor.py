@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -212,11 +213,20 @@ def moves(lattice: Lattice, bike: BikeParams) -> list[Move]:
 
 @dataclass(frozen=True)
 class LatticeGrids:
-    """The request's one ground grid over the lattice, inflated twice: by the body's footprint and margin (what a
-    station costs), and by the body alone (whether a way touches a hazard)."""
+    """The request's one ground grid over the lattice, inflated by the body's footprint and margin (what a station
+    costs) and, only where commitment asks, by the body alone (whether a way touches a hazard)."""
 
-    priced: InflatedGrid
-    body: InflatedGrid
+    grid: GroundGrid
+    footprint: Footprint
+    bins: tuple[int, int, float]
+
+    @cached_property
+    def priced(self) -> InflatedGrid:
+        return self.grid.inflated(self.footprint, *self.bins)
+
+    @cached_property
+    def body(self) -> InflatedGrid:
+        return self.grid.inflated(replace(self.footprint, bands=()), *self.bins)
 
 
 def lattice_grid(
@@ -234,8 +244,7 @@ def lattice_grid(
     grid = GroundGrid.covering(
         risk_map, intrinsics, extrinsics, x, y, heading, footprint.reach, memory, GRID_RESOLUTION_M
     )
-    bins = heading_bins(torch.from_numpy(yaw))
-    return LatticeGrids(grid.inflated(footprint, *bins), grid.inflated(replace(footprint, bands=()), *bins))
+    return LatticeGrids(grid, footprint, heading_bins(torch.from_numpy(yaw)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -400,7 +409,7 @@ def choose(costs: LatticeCosts, move_set: Sequence[Move], committed: np.ndarray 
     request's map) unless the cheapest is clearly cheaper (``SWITCH_RATIO``, ``SWITCH_MARGIN``) or the committed
     one became infeasible. Commitment is for choosing between clear ways: a committed way seen to touch a hazard is
     left for a clear one however little cheaper (a way chosen before the hazard was mapped ran straight through a
-    pothole, kept because the way round, near the road's edge, was not that much cheaper)."""
+    pothole, kept because the way round was not that much cheaper)."""
     found = search(costs, move_set)
     if committed is None:
         return None if found is None else Choice(found, "none")
