@@ -303,11 +303,11 @@ class Route:
         return float(x), float(y)
 
     def ahead(self, state: BikeState) -> list[tuple[float, float]]:
-        """/plan's ``route``: the goal's line along the road (on past the goal, to the road's end), from just
-        behind the bike to ROUTE_AHEAD_M ahead: the reference the corridor search measures offsets from, and whose
-        end ends its horizon."""
+        """/plan's ``route``: the goal's line along the road, from just behind the bike to ROUTE_AHEAD_M ahead or
+        the goal, where the ride ends, as a navigation unit's route does: the reference the corridor search measures
+        offsets from, and whose end ends its horizon."""
         here = float(self.road.arc_length(state.x, state.y))
-        end = max(min(here + ROUTE_AHEAD_M, self.road.length_m), here + ROUTE_SPACING_M)
+        end = max(min(here + ROUTE_AHEAD_M, self.goal_s), here + ROUTE_SPACING_M)
         s = np.arange(here - ROUTE_BEHIND_M, end + ROUTE_SPACING_M / 2, ROUTE_SPACING_M)
         x, y = self.road.to_world(s, np.full_like(s, self.goal_offset))
         return [(float(a), float(b)) for a, b in zip(x, y)]

@@ -4,7 +4,8 @@ A Frenet lattice (Werling et al., 2010; Apollo's lattice planner): stations ever
 line, out to ``HORIZON_S`` at the bike's speed (clamped to ``HORIZON_M``), and lateral offsets from it every
 ``OFFSET_STEP_M`` within ``±OFFSET_RANGE_M``. The bike holds an offset, or moves to another by a quintic lateral
 profile (no lateral slope or curvature at either end) whose length keeps it within the lean limit (lateral
-acceleration ``g·tan φ_max``, the reference line's own bend counted) and the lean-rate limit at its speed. Dynamic
+acceleration ``g·tan φ_max``, the reference line's own bend counted) and the lean-rate limit at its speed, or at a
+crawl within the steering lock and the rider's steering rate (``moves``). Dynamic
 programming over the stations finds the cheapest path from the bike's offset to the horizon. A station costs the
 risk under the whole footprint and its margin there, read from a footprint-inflated ground grid made once a request
 (``GroundGrid.covering``; the road's edge is in the risk map as off-road cost), plus a small price per metre of
@@ -17,11 +18,12 @@ few numpy passes, and prices any path the same way from one request to the next,
 (``choose``).
 
 The reference line is the request's route (world points in order: the road's centre line or the rider's intended
-line ahead), or without one the straight line from the bike towards the goal; offsets are > 0 to its left. A route
-ends the horizon where it ends: the way beyond it is not known (a road's end, the map's edge), and a path priced
-there would be chosen for ground the bike will not ride. The
-bike's speed is held over the horizon: slowing only widens what it can do. Moves start and end laterally at rest,
-so the bike's own lateral motion at the start is not counted.
+line ahead), or without one the straight line from the bike to the goal; offsets are > 0 to its left. The horizon
+ends where the line does: the way beyond a route is not known (a road's end, the map's edge, the destination), nor
+beyond the goal without one, and a path priced there would be chosen for ground the bike will not ride. (Priced past
+the goal, a far stretch of road the camera's road rule wrongly marked off the asphalt kept the corridor in the other
+lane, and the bike passed the goal 2–4 m aside.) The bike's speed is held over the horizon: slowing only widens
+what it can do. Moves start and end laterally at rest, so the bike's own lateral motion at the start is not counted.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import numpy as np
 import torch
 
 from service.core.camera import Extrinsics, Intrinsics
-from service.core.dynamics import GRAVITY, BikeParams
+from service.core.dynamics import BikeParams
 from service.core.ground_grid import TOUCH_RISK, Footprint, GroundGrid, InflatedGrid, heading_bins
 
 HORIZON_S = 6.0
@@ -101,16 +103,15 @@ class ReferenceLine:
         goal: tuple[float, float],
         yaw: float,
     ) -> ReferenceLine:
-        """The route, bounded at its end; without one the line from ``start`` towards ``goal`` (along ``yaw`` when
-        they coincide), unbounded."""
+        """The route; without one the line from ``start`` to ``goal``; both bounded at their end. Where the goal
+        is at the start too, the line on from ``start`` along ``yaw``, unbounded."""
         if route is not None:
             points = np.asarray(route, dtype=np.float64)
             if np.hypot(*np.ptp(points, axis=0)) > 1e-6:
                 return cls(points, bounded=True)
-        ahead = np.subtract(goal, start)
-        if np.hypot(*ahead) < 1e-6:
-            ahead = np.array([math.cos(yaw), math.sin(yaw)])
-        return cls(np.array([start, np.add(start, ahead)], dtype=np.float64))
+        if np.hypot(*np.subtract(goal, start)) > 1e-6:
+            return cls(np.array([start, goal], dtype=np.float64), bounded=True)
+        return cls(np.array([start, np.add(start, [math.cos(yaw), math.sin(yaw)])], dtype=np.float64))
 
     def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World x, y and heading at arc lengths ``s``, straight on past the ends."""
@@ -163,7 +164,7 @@ class Lattice:
         s, d = reference.project(np.array([x]), np.array([y]))
         speed = max(speed, 1.0)
         length = float(np.clip(HORIZON_S * speed, *HORIZON_M))
-        if reference.bounded:  # at least one station ahead, where the bike is at (or past) the route's end
+        if reference.bounded:  # at least one station ahead, where the bike is at (or past) the way's end
             length = min(length, max(float(reference.lengths[-1] - s[0]), STATION_M))
         stations = float(s[0]) + np.arange(0.0, length + STATION_M / 2, STATION_M)
         offsets = np.arange(-OFFSET_RANGE_M, OFFSET_RANGE_M + OFFSET_STEP_M / 2, OFFSET_STEP_M)
@@ -184,16 +185,19 @@ class Move:
 
 
 def moves(lattice: Lattice, bike: BikeParams) -> list[Move]:
-    """Holding, and the quintic lateral moves of ``MOVE_CELLS`` within the lean and lean-rate limits at the
-    lattice's speed: a move of Δy over L needs ``5.77·Δy / L² ≤ κ_max`` and ``60·Δy / L³ ≤ dκ/ds_max``, with
-    ``κ_max = g·tan φ_max / v² − |κ_reference|`` and ``dκ/ds_max = g·φ̇_max / v³`` (the lean φ ≈ v²κ/g near upright,
-    so φ̇ = v³/g · dκ/ds). Where the reference's own bend takes all the lean there is, the bike holds its offset."""
+    """Holding, and the quintic lateral moves of ``MOVE_CELLS`` the bike can ride at the lattice's speed: a move of
+    Δy over L needs ``5.77·Δy / L² ≤ κ_max − |κ_reference|`` and ``60·Δy / L³ ≤ dκ/ds_max``, the limits of the DWA's
+    own dynamics: the lean (``κ ≤ g·tan φ_max / v²``) or the steering lock, whichever binds, and the steering rate
+    that keeps the lean rate in bounds (``dκ/ds = δ̇ / (L·v)`` near upright, ``g·φ̇_max / v³`` at speed) or the
+    rider's. At a crawl the lock and the rider's hands bind: sized by the lean alone, moves at 1–2 m/s jumped 3 m in a
+    few metres, and the bike crept among hazards after a corridor it could not follow. Where the reference's own
+    bend takes all the curvature there is, the bike holds its offset."""
     held = [Move(0, np.zeros(1, dtype=np.int64))]
     _, _, yaw = lattice.reference.pose(lattice.stations)
     bend = float(np.abs(np.diff(yaw)).max(initial=0.0)) / STATION_M
-    v = lattice.speed
-    max_curvature = GRAVITY * math.tan(bike.max_lean) / v**2 - bend
-    max_change = GRAVITY * bike.max_lean_rate / v**3
+    speed = torch.tensor(lattice.speed, dtype=torch.float64)
+    max_curvature = float(bike.tan_steer_limit(speed * speed)) / bike.wheelbase - bend
+    max_change = float(bike.steer_rate_limit(speed)) / (bike.wheelbase * lattice.speed)
     if max_curvature <= 0.0:
         return held
     result = list(held)

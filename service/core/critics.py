@@ -3,8 +3,8 @@
 Every critic scores all rollouts at once and returns ``ψ (B, R)``; some also rule rollouts infeasible.
 The paper's three are goal, speed and risk; lean, obstacles (the plain DWA baseline uses them), continuity and
 the peak risk are ours, and so is the corridor: where a request follows one (``service/core/corridor.py``), the
-corridor critic's distance to its centreline takes the place of the goal critic's pull, which is then zero;
-without a risk map there is no corridor, and plain DWA is the paper's.
+corridor critic keeps the rollouts on its centreline and the goal critic pulls along it; without a risk map there
+is no corridor, and plain DWA is the paper's.
 
 A critic carries its name and its default weight β, and ``DEFAULT_CRITICS`` is the one registry: the planner's
 ``CostWeights``, the request's ``planner.weights`` and the answer's ``cost`` and ``terms`` are all derived from it.
@@ -30,7 +30,7 @@ class RolloutBatch:
     rollouts: Rollouts
     bike: BikeParams
     goal: torch.Tensor
-    """(B, 2) world x, y."""
+    """(B, 2) world x, y the goal critic pulls to: the request's goal, or a point of the corridor it follows."""
     desired_speed: torch.Tensor
     """(B, 1): the paper's v_max, the speed the rider would like to hold."""
     waypoint_risk: torch.Tensor | None
@@ -78,8 +78,13 @@ class Critic(Protocol):
 
 
 class GoalCritic:
-    """ψ_goal: Euclidean distance from the rollout's final position to the goal (m); zero for a request that
-    follows a corridor, whose critic then pulls instead."""
+    """ψ_goal: Euclidean distance from the rollout's final position to the goal (m); for a request that follows a
+    corridor, to the corridor's point as far ahead as the rollouts reach (a pure-pursuit carrot: one farther on
+    would pull the rollouts across a bend's inside, off the corridor).
+
+    Either way it is what makes riding on worth more than stopping: a rollout that brakes to a stop ends tens of
+    metres short of it. (Zeroed where a corridor was followed, only the speed critic's few units stood against a
+    peak risk's, and the bike crawled to a stop before hazards it had a way round.)"""
 
     name = "goal"
     default_weight = 1.0
@@ -87,10 +92,7 @@ class GoalCritic:
     def evaluate(self, batch: RolloutBatch) -> Score:
         dx = batch.rollouts.x[:, -1] - batch.goal[:, 0:1]
         dy = batch.rollouts.y[:, -1] - batch.goal[:, 1:2]
-        distance = torch.hypot(dx, dy)
-        if batch.follows_corridor is None:
-            return Score(distance)
-        return Score(distance.masked_fill(batch.follows_corridor, 0.0))
+        return Score(torch.hypot(dx, dy))
 
 
 class SpeedCritic:
@@ -197,8 +199,8 @@ class CorridorCritic:
     """ψ_corridor: the mean distance of the rollout's waypoints from the corridor's centreline (m); zero for a
     request that follows none.
 
-    It replaces the goal's pull where a corridor was chosen: the goal lies on the route's line, the corridor is the
-    way to it past the hazards the search saw over a longer horizon than the rollouts'."""
+    It keeps the rollouts on the way the search chose past the hazards, over a longer horizon than theirs; the goal
+    critic, pulling to a point of the corridor ahead, keeps them moving along it."""
 
     name = "corridor"
     # Heavier than the goal's pull (one distance at the end): this is a mean over every waypoint, and a rollout

@@ -445,7 +445,6 @@ class Planner:
         return RolloutBatch(
             rollouts=rollouts,
             bike=self.bike,
-            goal=torch.tensor([[r.goal_x, r.goal_y] for r in requests], dtype=dtype, device=device),
             desired_speed=torch.tensor(_desired_speeds(requests, sights), dtype=dtype, device=device)[:, None],
             waypoint_risk=waypoint_risk,
             obstacles=obstacles,
@@ -460,25 +459,30 @@ class Planner:
                 device=device,
             ),
             steer_rate_limit=self.bike.steer_rate_limit(start[:, 3:4]),
-            **self._corridor_tensors(choices, start, rollouts),
+            **self._corridor_tensors(requests, choices, start, rollouts),
         )
 
     def _corridor_tensors(
-        self, choices: Sequence[Choice | None], start: torch.Tensor, rollouts: Rollouts
+        self, requests: Sequence[PlanRequest], choices: Sequence[Choice | None], start: torch.Tensor, rollouts: Rollouts
     ) -> dict[str, torch.Tensor]:
-        """The corridor critic's inputs: each centreline as far as the rollouts reach (``CORRIDOR_SPACING``)."""
+        """The goal critic's target: the request's goal, or its corridor's point as far ahead as the rollouts reach
+        (``GoalCritic``); and the corridor critic's inputs: each centreline that far (``CORRIDOR_SPACING``)."""
+        goals = [(r.goal_x, r.goal_y) for r in requests]
         if all(choice is None for choice in choices):
-            return {}
+            return {"goal": torch.tensor(goals, dtype=torch.float32, device=self.device)}
         reach = torch.hypot(rollouts.x - start[:, 0, None, None], rollouts.y - start[:, 1, None, None])
         reach = reach.amax(dim=(1, 2)).tolist()
         lines = []
-        for choice, far in zip(choices, reach):
+        for row, (choice, far) in enumerate(zip(choices, reach)):
             points = np.zeros((2, 2)) if choice is None else choice.corridor.points
             count = min(len(points), math.ceil(far / STATION_M) + 2)
             lines.append(np.concatenate((points[: count - 1 : CORRIDOR_SPACING], points[count - 1 : count])))
+            if choice is not None:
+                goals[row] = tuple(points[count - 1])
         longest = max(len(line) for line in lines)
         padded = [np.concatenate((line, np.repeat(line[-1:], longest - len(line), axis=0))) for line in lines]
         return {
+            "goal": torch.tensor(goals, dtype=torch.float32, device=self.device),
             "corridor": torch.tensor(np.stack(padded), dtype=torch.float32, device=self.device),
             "follows_corridor": torch.tensor([[c is not None] for c in choices], device=self.device),
         }

@@ -17,7 +17,7 @@ from service.core.corridor import (
     ReferenceLine,
     moves,
 )
-from service.core.critics import DEFAULT_CRITICS, CorridorCritic, GoalCritic, RolloutBatch
+from service.core.critics import DEFAULT_CRITICS, CorridorCritic, RolloutBatch
 from service.core.dynamics import GRAVITY, BikeParams, simulate
 from service.core.errors import InputError
 from service.core.planner import BikeState, Obstacle, Planner, PlannerConfig, PlanRequest, PlanResult
@@ -78,8 +78,20 @@ def test_the_one_gap_aside_and_ahead_is_found_and_the_dwa_steers_for_it(gap: flo
     assert result.corridor is not None and result.corridor.reason == "none"
     assert _offset_at(result, 22.0) == pytest.approx(gap, abs=IN_GAP_M)
     assert math.copysign(1.0, result.steer_rate) == math.copysign(1.0, gap)
-    assert result.terms["goal"] == 0.0  # the corridor pulls instead
     assert result.terms["corridor"] < 0.5
+    # The goal's pull is to the corridor's point as far ahead as the rollouts reach: short of the goal 60 m on.
+    end, points = result.trajectory[-1], result.corridor.corridor.points
+    distances = np.hypot(points[:, 0] - end.x, points[:, 1] - end.y)
+    assert result.terms["goal"] == pytest.approx(float(distances[np.flatnonzero(points[:, 0] > end.x)[0]]), abs=1.5)
+    assert result.terms["goal"] < 5.0
+
+
+def test_a_gap_the_body_fits_through_is_ridden_at_speed_not_braked_short_of():
+    # 1.5 m between two potholes: the body (0.8 m) fits, its margin touches a little. Stopping short touches
+    # nothing, so only the pull to the corridor's end makes riding on through it worth more.
+    result = _plan([Pothole(x=20.0, y=side * 2.25, semi_x=0.6, semi_y=1.5, depth=0.06) for side in (-1, 1)])
+    assert result.corridor is not None and abs(_offset_at(result, 20.0)) < 0.2
+    assert result.accel >= 0.0 and result.trajectory[-1].v == pytest.approx(8.0, abs=0.1)
 
 
 def test_staggered_potholes_are_threaded_without_touching_any():
@@ -108,11 +120,13 @@ def test_a_gap_too_close_aside_for_the_lean_rate_at_speed_is_not_taken():
     assert _offset_at(_plan(_wall(12.0, (2.0,)), speed=3.0), 12.0) == pytest.approx(2.0, abs=IN_GAP_M)
 
 
-@pytest.mark.parametrize("speed", [4.0, 8.0, 13.0])
-def test_every_move_keeps_within_the_lean_and_lean_rate_limits(speed: float):
-    lattice = Lattice.around(ReferenceLine.of(None, (0.0, 0.0), (60.0, 0.0), 0.0), 0.0, 0.0, speed)
-    max_curvature = GRAVITY * math.tan(BIKE.max_lean) / speed**2
-    max_change = GRAVITY * BIKE.max_lean_rate / speed**3
+@pytest.mark.parametrize("speed", [1.0, 2.0, 4.0, 8.0, 13.0])
+def test_every_move_keeps_within_the_lean_steering_and_their_rate_limits(speed: float):
+    lattice = Lattice.around(ReferenceLine.of(None, (0.0, 0.0), (90.0, 0.0), 0.0), 0.0, 0.0, speed)
+    # Curvature: the lean's, or the steering lock's at a crawl; its change along the way: the lean rate's, or the
+    # rider's steering rate (δ̇ / (L·v) near upright) at a crawl.
+    max_curvature = min(GRAVITY * math.tan(BIKE.max_lean) / speed**2, math.tan(BIKE.max_steer) / BIKE.wheelbase)
+    max_change = min(GRAVITY * BIKE.max_lean_rate / speed**3, BIKE.max_steer_rate / (BIKE.wheelbase * speed))
     for move in moves(lattice, BIKE):
         if move.cells == 0:
             continue
@@ -133,17 +147,21 @@ def test_on_a_bend_the_corridor_follows_the_route():
     assert points[-1, 1] > 10.0  # well round the bend, not straight on
 
 
-def test_the_horizon_ends_where_the_route_does():
-    # A wall but for a gap 2 m left, 30 m ahead: within the horizon at 8 m/s (48 m), beyond a route that ends at 20 m.
+def test_the_horizon_ends_where_the_route_or_without_one_the_goal_does():
+    # A wall but for a gap 2 m left, 30 m ahead: within the horizon at 8 m/s (48 m), beyond a route that ends at 20 m
+    # or, without a route, a goal 18 m ahead. Past either the corridor prices nothing, and keeps to its line.
     wall = _wall(30.0, (2.0,))
-    route = [(x, 0.0) for x in np.arange(-2.0, 20.1, 2.0)]
-    bounded = _plan(wall, route=route, goal=(18.0, 0.0))
-    points = bounded.corridor.corridor.points
-    assert points[-1, 0] == pytest.approx(20.0, abs=STATION_M)
-    assert np.abs(points[:, 1]).max() < 0.1  # nothing ahead on the route: the corridor keeps to its line
-    unbounded = _plan(wall, goal=(18.0, 0.0))  # the line towards the goal, without a route, runs on
-    assert unbounded.corridor.corridor.points[-1, 0] > 40.0
-    assert _offset_at(unbounded, 30.0) == pytest.approx(2.0, abs=IN_GAP_M)
+    short_route = [(x, 0.0) for x in np.arange(-2.0, 20.1, 2.0)]
+    long_route = [(x, 0.0) for x in np.arange(-2.0, 80.1, 2.0)]
+    for route, goal, end in ((short_route, (40.0, 0.0), 20.0), (None, (18.0, 0.0), 18.0)):
+        points = _plan(wall, route=route, goal=goal).corridor.corridor.points
+        assert points[-1, 0] == pytest.approx(end, abs=STATION_M)
+        assert np.abs(points[:, 1]).max() < 0.1
+    # A goal nearer than a route's end is only what the DWA steers for (a carrot round a bend): the route goes on.
+    for route, goal in ((long_route, (18.0, 0.0)), (None, (70.0, 0.0))):
+        beyond = _plan(wall, route=route, goal=goal)
+        assert beyond.corridor.corridor.points[-1, 0] > 40.0
+        assert _offset_at(beyond, 30.0) == pytest.approx(2.0, abs=IN_GAP_M)
 
 
 def _committed(result: PlanResult) -> np.ndarray:
@@ -223,12 +241,10 @@ def _batch(y_offset: float, follows: bool) -> RolloutBatch:
     )
 
 
-def test_the_corridor_critic_is_the_mean_distance_to_the_centreline_and_replaces_the_goals_pull():
+def test_the_corridor_critic_is_the_mean_distance_to_the_centreline():
     assert float(CorridorCritic().evaluate(_batch(0.0, True)).cost) == pytest.approx(0.0, abs=1e-5)
     assert float(CorridorCritic().evaluate(_batch(1.5, True)).cost) == pytest.approx(1.5, abs=1e-4)
     assert float(CorridorCritic().evaluate(_batch(1.5, False)).cost) == 0.0
-    assert float(GoalCritic().evaluate(_batch(1.5, True)).cost) == 0.0
-    assert float(GoalCritic().evaluate(_batch(1.5, False)).cost) > 10.0
 
 
 @pytest.mark.parametrize(

@@ -203,7 +203,7 @@ def test_plan_follows_a_corridor_along_the_route_and_keeps_it_for_its_stream(liv
         assert first["committed"] and first["reason"] == "none" and len(first["points"]) >= 40
         assert first["points"][0] == pytest.approx({"x": 0.0, "y": 0.0}, abs=1e-3)
         second = client.post("/plan", json=streamed).json()
-        assert second["corridor"]["reason"] == "kept" and second["terms"]["goal"] == 0.0
+        assert second["corridor"]["reason"] == "kept" and second["corridor"]["points"] == first["points"]
         # Without a stream nothing is kept; without the trajectory the corridor's points are left out too.
         once = client.post("/plan", json=_plan_body(sample, riskmap_id=riskmap_id, trajectory=False)).json()
         assert once["corridor"]["points"] == [] and not once["corridor"]["committed"]

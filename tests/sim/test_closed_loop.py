@@ -123,8 +123,9 @@ def test_plan_is_given_the_goals_line_ahead_as_its_route_and_the_trial_as_its_st
     s, offset = bend.to_road(*np.array(route).T)
     assert s[0] == pytest.approx(20.0 - ROUTE_BEHIND_M) and s[-1] == pytest.approx(20.0 + ROUTE_AHEAD_M)
     assert np.allclose(offset, 0.5) and np.all(np.diff(s) > 0)  # the goal's line, round the bend
-    near_end = Route(bend, goal).ahead(replace(state, x=goal[0], y=goal[1]))
-    assert float(bend.to_road(*near_end[-1])[0]) == pytest.approx(bend.length_m, abs=2.0)  # not past the road
+    near_goal = tuple(float(v) for v in bend.to_world(100.0, 0.5))
+    near_end = Route(bend, goal).ahead(replace(state, x=near_goal[0], y=near_goal[1]))
+    assert float(bend.to_road(*near_end[-1])[0]) == pytest.approx(110.0, abs=2.0)  # not past the goal
     scenario = load_scenario(SCENARIOS / "paper-1-small-pothole-in-lane.json")
     camera = SimEnvironment(scenario.trial(0), trial_rng(scenario, 0)).camera()
     body = plan_body(state, goal, camera, "map", 10.0, None, route, "sim run/3")
