@@ -232,11 +232,13 @@ def test_slower_than_the_timeout_is_degraded(stub: Stub) -> None:
     held = threading.Event()
     stub.script = [answer(GOOD, gate=held)]
     try:
-        result = ask(reasoner(stub.url, timeout_s=0.2))  # the stub answers only after this returns
+        # The stub answers only after this returns. 1 s, not less: on a loaded 2-core host a 0.2 s budget ran out
+        # before the request had reached the stub at all.
+        result = ask(reasoner(stub.url, timeout_s=1.0))
     finally:
         held.set()
     assert result.degraded and result.hazards == []
-    assert result.degraded_reason == "timed out after 0.2 s"
+    assert result.degraded_reason == "timed out after 1 s"
     checked(stub, 1)
 
 
