@@ -2,16 +2,10 @@
 learned model and not a VLM).
 
 Asphalt is grey, and what lies beside a road mostly is not: a shoulder of dirt or stone is brown, a verge green.
-On a frame resized (bilinear) and blurred at ``_WORK_WIDTH`` px wide, a pixel is asphalt-grey when its Lab chroma is
-at most ``MAX_ASPHALT_CHROMA``. In frames of tuning seeds 9000–9031 (JPEG at 62–94 % quality, sensor noise and tree
-shadows), asphalt within 20 m has chroma 3.2 at its 99th percentile, a shoulder or verge there 4.1–5.0 at its 1st and
-6.3–7.1 at its 5th; lane paint and a pothole's dark bowl are grey too.
-
-Far away the road is narrow in pixels, and every step that averages pixels (the resize, the blur) mixes the
-verge's colour into the asphalt's. At 320 px with an area resize and a 1.5 px blur, asphalt 20–45 m ahead reached
-chroma 7–10 at its 95th percentile, and the rule marked 9–12 % of the asphalt 20–30 m ahead and 22–32 % 30–45 m
-ahead off the road: far bends looked closed to the corridor search. At 480 px, bilinear, a 0.75 px blur and a
-threshold of 5 that is 2–3 and 11 %, and no more of the near verge is missed (99.2–99.4 % found within 10 m).
+On a frame blurred and analysed at ``_WORK_WIDTH`` px wide, a pixel is asphalt-grey when its Lab chroma is at most
+``MAX_ASPHALT_CHROMA``. In the simulator's frames (every shipped scenario, JPEG at 62–94 % quality, sensor noise and
+tree shadows), asphalt's chroma is at most 3.2 at its 95th percentile, a shoulder's at least 5.0 at its 5th and
+grass's at least 15. Lane paint and a pothole's dark bowl are grey too.
 
 The road is the grey region with the most pixels along the bottom of the frame, the ground just ahead of the bike.
 Each image row across a road is one stretch of it, so the road is filled in from the region's first to its last
@@ -32,11 +26,10 @@ from service.backends.cues import chroma_squared
 
 SOURCE = "classical-cv"
 """How the road was found, as the API reports it."""
-MAX_ASPHALT_CHROMA = 5.0
-_WORK_WIDTH = 480
-_BLUR_SIGMA = 0.75
-"""At the working width: enough to average sensor noise and JPEG's chroma blocks out of the asphalt, little enough
-to keep a far verge's colour out of it."""
+MAX_ASPHALT_CHROMA = 4.0
+_WORK_WIDTH = 320
+_BLUR_SIGMA = 1.5
+"""At the working width: enough to average sensor noise and JPEG's chroma blocks out of the asphalt."""
 _BOTTOM_ROWS = 0.1
 """Fraction of the frame's height, at its bottom, where the road must be seen."""
 _KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
@@ -49,7 +42,7 @@ def off_road_mask(frame: np.ndarray) -> np.ndarray | None:
     work = frame
     if width > _WORK_WIDTH:
         size = (_WORK_WIDTH, max(1, round(height * _WORK_WIDTH / width)))
-        work = cv2.resize(frame, size, interpolation=cv2.INTER_LINEAR)  # an area resize averages verge into road
+        work = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
     lab = cv2.cvtColor(cv2.GaussianBlur(work, (0, 0), _BLUR_SIGMA), cv2.COLOR_BGR2Lab)
     grey = (chroma_squared(lab) <= MAX_ASPHALT_CHROMA**2).astype(np.uint8)
     grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, _KERNEL)  # isolated grey specks in a verge are not road

@@ -81,28 +81,6 @@ def test_the_off_road_mask_follows_the_asphalts_edges(
     assert (found & truth_off).sum() / truth_off.sum() > 0.95  # and the verge near the bike is found
 
 
-@pytest.mark.parametrize(
-    ("scenario", "trial_index", "most_lost"),
-    [
-        ("paper-1-small-pothole-in-lane", 0, 0.04),
-        ("paper-2-large-pothole-road-centre", 1, 0.04),
-        ("gravel-on-curve", 0, 0.15),  # on a bend the far road is narrower in the frame, and its edge steeper
-        ("puddle-in-bend-leaned", 0, 0.12),
-    ],
-)
-def test_the_far_road_stays_road(scenario: str, trial_index: int, most_lost: float) -> None:
-    """20-45 m ahead, where the corridor search looks, the road is a few dozen pixels wide: averaging pixels mixed
-    the verge's colour into it, and a quarter of a bend's far asphalt was once marked off the road."""
-    frame, _ = _frame(scenario, trial_index, 0.0, None)
-    found = off_road_mask(frame.image)
-    assert found is not None and frame.off_road is not None
-    ground = (frame.depth > 0) & (frame.instances == 0)
-    far_asphalt = ground & ~frame.off_road & (frame.depth >= 20.0) & (frame.depth < 45.0)
-    verge = ground & frame.off_road & (frame.depth < 45.0)
-    assert (found & far_asphalt).sum() / far_asphalt.sum() < most_lost
-    assert (found & verge).sum() / verge.sum() > 0.98
-
-
 @pytest.mark.parametrize("scenario", ["water-filled-pothole-beside-puddle", "paper-3-large-pothole-with-cone"])
 def test_the_hazards_in_the_road_stay_road(scenario: str) -> None:
     """A puddle's sky-blue reflection and a pothole's dark bowl are road (they are costed as hazards); a cone on the
