@@ -274,8 +274,8 @@ class PlanBody(StrictModel):
         max_length=MAX_ROUTE_POINTS,
         description="World points in order, from about the bike on: the road's centre line or the rider's intended "
         "line ahead (a navigation unit's route). With a riskmap_id, the corridor search measures its lateral offsets "
-        "from this line, so the corridor bends with the road; absent, from the straight line from the bike towards "
-        "the goal.",
+        "from this line, so the corridor bends with the road; absent, from the straight line from the bike to the "
+        "goal. The corridor's horizon ends where the line does.",
     )
     stream_id: str | None = Field(
         None,

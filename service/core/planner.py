@@ -206,7 +206,7 @@ class PlanRequest:
     each waypoint costs the larger of the two, so a hazard that left the frame's view still counts."""
     route: Sequence[tuple[float, float]] | None = None
     """World x, y in order: the road's centre line or the rider's intended line ahead, the reference the corridor's
-    offsets are measured from; None = the straight line from the bike towards the goal (``corridor``)."""
+    offsets are measured from; None = the straight line from the bike to the goal (``corridor``)."""
     committed: np.ndarray | None = None
     """(P, 2) the centreline of the corridor this request's stream follows, if any: it is kept unless a clearly
     better one is found or it became infeasible (``corridor.choose``)."""
