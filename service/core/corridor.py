@@ -272,6 +272,11 @@ class Corridor:
     __hash__ = None  # type: ignore[assignment]  # mutable arrays inside
 
 
+def _read(grid: InflatedGrid, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """An inflated grid's risk at world poses."""
+    return grid.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw))).numpy()
+
+
 class LatticeCosts:
     """What a path on the lattice costs: one grid read per station, whatever its offsets (module docstring)."""
 
@@ -296,7 +301,7 @@ class LatticeCosts:
         """The cost of being at ``(s, d)`` (stations along the first axis) for one station's length: risk, distance
         from the line and, at the goal's station, from the goal; inf within reach of a standing obstacle."""
         x, y, yaw = self.lattice.reference.to_world(s, d)
-        risk = self.grids.priced.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw))).numpy()
+        risk = _read(self.grids.priced, x, y, yaw)
         cost = (risk + REFERENCE_COST * np.abs(d)) * STATION_M
         if self.goal is not None:
             station, offset = self.goal
@@ -309,8 +314,7 @@ class LatticeCosts:
         """Whether a path with ``offsets`` at the lattice's stations has risk under the body (its margin not
         counted: a narrow gap's ways all have some there) anywhere ahead of the bike's station."""
         x, y, yaw = self.lattice.reference.to_world(self.lattice.stations[1:], offsets[1:])
-        risk = self.grids.body.sample(*(torch.from_numpy(v.astype(np.float32)) for v in (x, y, yaw)))
-        return bool((risk > TOUCH_RISK).any())
+        return bool((_read(self.grids.body, x, y, yaw) > TOUCH_RISK).any())
 
     def path_cost(self, offsets: np.ndarray) -> float:
         """The cost of a path with ``offsets`` at the lattice's stations, from the bike's own offset; inf where it
