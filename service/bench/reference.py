@@ -15,7 +15,7 @@ import torch
 
 from service.core.camera import NEAR_PLANE_M
 from service.core.dynamics import GRAVITY, BikeParams, steering_time
-from service.core.planner import PlanRequest, planned_body_points
+from service.core.planner import STOP_TAIL_POINTS, PlanRequest, planned_body_points
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,12 @@ def reference_score(
         steer = min(max(state.steer + steer_rate * acting, -limit), limit)
         return speed, math.tan(steer)
 
+    def body_risk(x: float, y: float, yaw: float) -> float:
+        c, s = math.cos(yaw), math.sin(yaw)
+        pixels = [(_project(K, T_cw, x + a * c - o * s, y + a * s + o * c), weight) for a, o, weight in body]
+        # A point behind the near plane samples nothing.
+        return max(0.0 if p is None else weight * _bilinear(cost_map, *p) for p, weight in pixels)
+
     x, y, yaw = state.x, state.y, state.yaw
     speed, tan_steer = speed_and_tan(0)
     lean = state.lean if state.lean is not None else math.atan(state.v**2 * math.tan(state.steer) * lean_gain)
@@ -83,15 +89,21 @@ def reference_score(
         max_abs_lean = max(max_abs_lean, abs(next_lean))
         lean = next_lean
         if cost_map is not None:
-            c, s = math.cos(yaw), math.sin(yaw)
-            pixels = [(_project(K, T_cw, x + a * c - o * s, y + a * s + o * c), weight) for a, o, weight in body]
-            # A point behind the near plane samples nothing.
-            risk = max(0.0 if p is None else weight * _bilinear(cost_map, *p) for p, weight in pixels)
+            risk = body_risk(x, y, yaw)
             risk_sum += risk
             risk_peak = max(risk_peak, risk)
         for obstacle in request.obstacles:
             gap = math.hypot(x - obstacle.x, y - obstacle.y) - obstacle.radius - bike.width / 2
             closest = min(closest, gap)
+    if cost_map is not None:
+        # The stopping tail: braking at the limit from the end while holding the steering, an arc of its curvature.
+        curvature, stop = tan_steer / bike.wheelbase, speed * speed / (2.0 * bike.max_brake)
+        for k in range(1, STOP_TAIL_POINTS + 1):
+            reach = stop * k / STOP_TAIL_POINTS
+            turn = curvature * reach
+            chord = reach if turn == 0.0 else reach * math.sin(turn / 2) / (turn / 2)
+            tail_x, tail_y = x + chord * math.cos(yaw + turn / 2), y + chord * math.sin(yaw + turn / 2)
+            risk_peak = max(risk_peak, body_risk(tail_x, tail_y, yaw + turn))
 
     terms = {
         "goal": math.hypot(x - request.goal_x, y - request.goal_y),

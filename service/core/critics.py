@@ -52,12 +52,18 @@ class RolloutBatch:
     where no request of the batch follows one."""
     follows_corridor: torch.Tensor | None = None
     """(B, 1) whether the request follows its corridor (the others' rows of ``corridor`` are padding)."""
+    tail_risk: torch.Tensor | None = None
+    """(B, K, R) risk under the body along each rollout's stopping tail (``Rollouts.with_stopping_tail``), or None
+    without a risk map: in the peak, not in the paper's mean over the horizon."""
 
     @cached_property
     def peak_risk(self) -> torch.Tensor | None:
-        """(B, R) the highest risk under the body along each rollout, or None without a risk map; computed once, for
-        the peak-risk critic and the planner's braking message."""
-        return None if self.waypoint_risk is None else self.waypoint_risk.amax(dim=1)
+        """(B, R) the highest risk under the body along each rollout and its stopping tail, or None without a risk
+        map; computed once, for the peak-risk critic and the planner's braking message."""
+        if self.waypoint_risk is None:
+            return None
+        peak = self.waypoint_risk.amax(dim=1)
+        return peak if self.tail_risk is None else torch.maximum(peak, self.tail_risk.amax(dim=1))
 
 
 @dataclass(frozen=True)
@@ -126,7 +132,13 @@ class PeakRiskCritic:
     The paper's ψ_risk is a mean over the horizon, so a rollout that clips a hazard's edge for 2 of its 30
     waypoints costs a fifteenth of one that rides through it, about what a swerve costs in lean and continuity:
     the planner clipped edges. Success is never touching, however briefly, and the peak says that. It also makes
-    braking the answer where every way touches: a rollout that stops short touches nothing."""
+    braking the answer where every way touches: a rollout that stops short touches nothing.
+
+    The peak also counts each rollout's stopping tail: where the bike would go after the horizon if it braked at its
+    limit from there. Without it a receding horizon puts a hazard off: a rollout that brakes just enough to end its
+    3 s short of a hazard it could no longer stop before looked clear, and the next plan, a step nearer, did the
+    same, so the bike neither braked nor swerved (tuning seed 9007: it alternated between the two every few steps
+    and rode into a puddle it had mapped 30 m ahead)."""
 
     name = "peak_risk"
     # A stop within the horizon costs the speed critic's shortfall and the goal distance it gives up: about 20 at

@@ -79,6 +79,15 @@ class BikeParams:
 
 
 @dataclass(frozen=True)
+class Poses:
+    """World poses ``(B, S, R)``: where the body is, and which way it points."""
+
+    x: torch.Tensor
+    y: torch.Tensor
+    yaw: torch.Tensor
+
+
+@dataclass(frozen=True)
 class Rollouts:
     """Trajectories ``(B, S, R)`` at the S steps after the start (time-major: reductions over time are cheap);
     ``max_abs_lean`` and ``feasible`` are ``(B, R)``."""
@@ -101,6 +110,23 @@ class Rollouts:
     @property
     def lean(self) -> torch.Tensor:
         return torch.atan(self.tan_lean)
+
+    def with_stopping_tail(self, bike: BikeParams, points: int) -> Poses:
+        """The waypoints, then ``points`` poses ``(B, points, R)`` spread evenly over each rollout's stopping tail:
+        from its end, braking at the bike's limit while holding its last steering angle (an arc of that curvature)
+        until it stops. A rollout whose end leaves no room to stop before a hazard touches it there."""
+        speed = self.speed[:, -1:]
+        stop = speed * speed / (2.0 * bike.max_brake)
+        fractions = torch.arange(1, points + 1, dtype=speed.dtype, device=speed.device).view(1, -1, 1) / points
+        reach = stop * fractions  # (B, points, R) arc length from the end
+        turn = reach * self.tan_steer[:, -1:] / bike.wheelbase
+        chord = reach * torch.sinc(turn / (2.0 * math.pi))  # reach · sin(turn/2) / (turn/2)
+        heading = self.yaw[:, -1:] + 0.5 * turn
+        return Poses(
+            torch.cat((self.x, torch.addcmul(self.x[:, -1:], chord, torch.cos(heading))), dim=1),
+            torch.cat((self.y, torch.addcmul(self.y[:, -1:], chord, torch.sin(heading))), dim=1),
+            torch.cat((self.yaw, self.yaw[:, -1:] + turn), dim=1),
+        )
 
     def path(self, rows: torch.Tensor, columns: torch.Tensor) -> torch.Tensor:
         """``(len(rows), 6, S)``: x, y, yaw, speed, steer and lean of rollout ``columns[i]`` of request ``rows[i]``."""

@@ -28,7 +28,7 @@ from service.core.corridor import (
     moves,
 )
 from service.core.critics import DEFAULT_CRITICS, CostWeights, Critic, RolloutBatch, Score
-from service.core.dynamics import BikeParams, Rollouts, simulate
+from service.core.dynamics import BikeParams, Poses, Rollouts, simulate
 from service.core.errors import InputError, require_finite, require_finite_fields
 from service.core.ground_grid import DEFAULT_RESOLUTION_M, TOUCH_RISK, GroundGrid, heading_bins
 from service.core.ground_grid import Footprint as GridFootprint
@@ -78,6 +78,10 @@ GRID_CELL_COST = 0.35
 """What inflating one grid cell for one heading bin costs, in exact body-point samples: measured here (one
 thread), a 441-rollout plan at 10 m/s samples 132 k body points in about 3 ms, and building and reading its grid,
 92 k cells × 7 bins, takes about 8 ms."""
+
+STOP_TAIL_POINTS = 8
+"""Poses on each rollout's stopping tail where the risk is read (``Rollouts.with_stopping_tail``): at 14 m/s the
+tail is 17 m, and 8 poses about a body length apart leave no gap between the body's sampled tail and nose."""
 
 MAX_ROUTE_POINTS = 512
 """Most points of a request's route: 2 m apart, 1 km of road."""
@@ -431,10 +435,13 @@ class Planner:
         sights: Sequence[SightLimit | None],
     ) -> RolloutBatch:
         dtype, device = torch.float32, self.device
-        waypoint_risk = None
+        waypoint_risk = tail_risk = None
         if requests[0].risk_map is not None:
-            grid = self._grid_pays(requests[0].config, rollouts)
-            waypoint_risk = (self._grid_risk if grid else self._exact_risk)(requests, rollouts)
+            poses = rollouts.with_stopping_tail(self.bike, STOP_TAIL_POINTS)
+            grid = self._grid_pays(requests[0].config, poses)
+            risk = (self._grid_risk if grid else self._exact_risk)(requests, poses)
+            steps = rollouts.x.shape[1]
+            waypoint_risk, tail_risk = risk[:, :steps], risk[:, steps:]
         most = max((len(r.obstacles) for r in requests), default=0)
         obstacles = torch.zeros((len(requests), most, 3), dtype=dtype, device=device)
         obstacle_valid = torch.zeros((len(requests), most), dtype=torch.bool, device=device)
@@ -447,6 +454,7 @@ class Planner:
             bike=self.bike,
             desired_speed=torch.tensor(_desired_speeds(requests, sights), dtype=dtype, device=device)[:, None],
             waypoint_risk=waypoint_risk,
+            tail_risk=tail_risk,
             obstacles=obstacles,
             obstacle_valid=obstacle_valid,
             obstacle_influence_m=torch.tensor(
@@ -487,8 +495,8 @@ class Planner:
             "follows_corridor": torch.tensor([[c is not None] for c in choices], device=self.device),
         }
 
-    def _exact_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
-        """The reference: every body point projected into the image and sampled, at every waypoint."""
+    def _exact_risk(self, requests: Sequence[PlanRequest], poses: Poses) -> torch.Tensor:
+        """The reference: every body point projected into the image and sampled, at every pose."""
         maps = torch.stack([torch.as_tensor(r.risk_map) for r in requests]).to(self.device, torch.float32)
         height, width = maps.shape[-2:]
         homography = torch.stack(
@@ -503,24 +511,24 @@ class Planner:
             ]
         ).to(torch.float32)
         body = planned_body_points(self.bike, requests[0].config)
-        risk = sample_body_risk(maps.unsqueeze(1), homography, rollouts.x, rollouts.y, rollouts.yaw, body)
+        risk = sample_body_risk(maps.unsqueeze(1), homography, poses.x, poses.y, poses.yaw, body)
         if requests[0].memory is None:  # the layout groups requests with a memory apart from those without
             return risk
         memories = [r.memory for r in requests if r.memory is not None]
         grids = torch.stack([torch.from_numpy(m.cost) for m in memories]).to(self.device, torch.float32)
         to_grid = torch.stack([_world_to_sample(m) for m in memories]).to(self.device, torch.float32)
-        remembered = sample_body_risk(grids.unsqueeze(1), to_grid, rollouts.x, rollouts.y, rollouts.yaw, body)
+        remembered = sample_body_risk(grids.unsqueeze(1), to_grid, poses.x, poses.y, poses.yaw, body)
         return torch.maximum(risk, remembered)
 
-    def _grid_pays(self, config: PlannerConfig, rollouts: Rollouts) -> bool:
+    def _grid_pays(self, config: PlannerConfig, poses: Poses) -> bool:
         """Whether the ground grid is cheaper than sampling every body point, for ``footprint="auto"``: its
         build grows with cells × heading bins, the sampling with waypoints × body points (the first request's
-        rollouts stand for the batch's)."""
+        poses stand for the batch's)."""
         if self.footprint != "auto":
             return self.footprint == "grid"
-        x, y, margin = rollouts.x[0], rollouts.y[0], 2 * self._grid_margin(config)
+        x, y, margin = poses.x[0], poses.y[0], 2 * self._grid_margin(config)
         cells = (float(x.max() - x.min()) + margin) * (float(y.max() - y.min()) + margin) / DEFAULT_RESOLUTION_M**2
-        _, bins, _ = heading_bins(rollouts.yaw[0])
+        _, bins, _ = heading_bins(poses.yaw[0])
         return x.numel() * config.body_samples > GRID_CELL_COST * cells * bins
 
     def _footprint(self, config: PlannerConfig) -> GridFootprint:
@@ -530,12 +538,12 @@ class Planner:
         """How far past the waypoints the grid reaches: as far as the footprint and its margin do, and more."""
         return self._footprint(config).reach + 0.5
 
-    def _grid_risk(self, requests: Sequence[PlanRequest], rollouts: Rollouts) -> torch.Tensor:
-        """One read a waypoint: each map warped onto the ground where its rollouts go, inflated by the body."""
+    def _grid_risk(self, requests: Sequence[PlanRequest], poses: Poses) -> torch.Tensor:
+        """One read a pose: each map warped onto the ground where its rollouts go, inflated by the body."""
         footprint, margin = self._footprint(requests[0].config), self._grid_margin(requests[0].config)
         risks = []
         for b, request in enumerate(requests):
-            x, y, yaw = rollouts.x[b], rollouts.y[b], rollouts.yaw[b]
+            x, y, yaw = poses.x[b], poses.y[b], poses.yaw[b]
             grid = GroundGrid.covering(
                 request.risk_map,
                 request.intrinsics,

@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -201,6 +202,27 @@ def test_a_closed_road_is_braked_for_and_the_answer_says_so(corridors: bool):
         and "every one that keeps its speed touches a hazard or its margin" in result.message
     )
     assert result.trajectory[-1].v == pytest.approx(max(0.0, 10.0 + 3.0 * result.accel), abs=1e-3)
+
+
+def test_braking_leaves_room_to_stop_before_a_hazard_past_the_horizon():
+    """A trench across the road 29 m ahead at 10 m/s: braking gently ends the 3 s just short of it, still too fast to
+    stop before it. The stopping tail counts it; the reference loop counts it alike."""
+    trench = Pothole(x=30.0, y=0.0, semi_x=1.0, semi_y=12.0, depth=0.08)
+    scene = road_scene([trench])
+    request = _request(_risk(scene=scene), extrinsics=scene.extrinsics)
+    result = EXACT.plan(request)
+    end, bike = result.trajectory[-1], EXACT.bike
+    nose_at_stop = end.x + end.v**2 / (2 * bike.max_brake) + bike.length - bike.rear_overhang
+    assert nose_at_stop < trench.x - trench.semi_x
+    assert result.terms["peak_risk"] == 0.0
+    # One sampled rollout, mid-window: it brakes gently and ends its 3 s short of the trench, and its tail runs in.
+    gentle = replace(request, config=PlannerConfig(accel_samples=1, steer_rate_samples=1))
+    planned = EXACT.plan(gentle)
+    reference = reference_score(
+        bike, gentle, planned.accel, planned.steer_rate, held_speed(gentle, sight_limit(gentle, bike))
+    )
+    assert planned.accel > -2.0 and reference.terms["peak_risk"] > 0.5
+    assert planned.terms["peak_risk"] == pytest.approx(reference.terms["peak_risk"], rel=1e-3)
 
 
 def test_the_papers_mean_risk_alone_rides_into_a_closed_road():
