@@ -50,7 +50,8 @@ async function call(path, init = {}) {
   const headers = new Headers(init.headers);
   if (key) headers.set("Authorization", `Bearer ${key}`);
   const response = await fetch(API + path, { ...init, headers });
-  if (response.status === 401) askForKey(Boolean(key));
+  // A refusal of a key already replaced (a poll sent before the rider saved one) must not ask again.
+  if (response.status === 401 && sessionStorage.getItem(KEY_ITEM) === key) askForKey(Boolean(key));
   if (!response.ok) {
     let detail = response.statusText;
     try {
