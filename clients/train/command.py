@@ -8,8 +8,12 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from clients.train.config import TrainConfig
+
+if TYPE_CHECKING:
+    from service.backends.segnet import SegNet
 
 REGRESSION_SEEDS = (10_000, 10_001)
 """The small held-out set that tests/train checks the shipped weights on (``regression`` in the card)."""
@@ -39,12 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def train_command(args: argparse.Namespace) -> int:
     # Imported here: the parser that lists this command must not load torch and the simulator.
-    from clients.sim.generate import HELD_OUT_SEEDS, TUNING_SEED_LIMIT
+    from clients.sim.generate import TUNING_SEED_LIMIT
     from clients.train.datasets import DatasetError
-    from clients.train.heldout import held_out_iou
     from clients.train.loop import CheckpointError, model_card, train
-    from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter
-    from service.backends.segnet import load_weights, save_weights
+    from service.backends.learned import DEFAULT_WEIGHTS
 
     names = [field.name for field in dataclasses.fields(TrainConfig) if field.name != "datasets"]
     config = TrainConfig(**{name: getattr(args, _dest(name)) for name in names}, datasets=tuple(args.dataset))
@@ -60,13 +62,25 @@ def train_command(args: argparse.Namespace) -> int:
         print(f"aras train segmenter: {error}", file=sys.stderr)
         return 2
     seconds = time.monotonic() - started
-    card = model_card(config, state, seconds, {})
-    save_weights(out, state.model, card)  # written first so the held-out scoring runs the saved weights
-    segmenter = LearnedSegmenter(out)
-    if args.held_out:
-        card["held_out"] = held_out_iou(segmenter, HELD_OUT_SEEDS[: args.held_out])
-    card["regression"] = held_out_iou(segmenter, **REGRESSION)
-    save_weights(out, load_weights(out).model, card)
-    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    card = score_card(out, state.model, model_card(config, state, seconds, {}), args.held_out)
     print(json.dumps({"weights": str(out), "card": card}, indent=2))
     return 0
+
+
+def score_card(weights: Path, model: SegNet, card: dict[str, Any], held_out: int) -> dict[str, Any]:
+    """``card`` with the held-out IoU of ``model`` served as ``card`` says (on the first ``held_out`` held-out
+    seeds, none for 0) and the regression set's; the weights and card are written to ``weights`` and beside it."""
+    from clients.sim.generate import HELD_OUT_SEEDS
+    from clients.train.heldout import held_out_iou
+    from service.backends.learned import LearnedSegmenter
+    from service.backends.segnet import save_weights
+
+    save_weights(weights, model, card)  # written first so the held-out scoring runs the saved weights
+    segmenter = LearnedSegmenter(weights)
+    card = dict(card)
+    if held_out:
+        card["held_out"] = held_out_iou(segmenter, HELD_OUT_SEEDS[:held_out])
+    card["regression"] = held_out_iou(segmenter, **REGRESSION)
+    save_weights(weights, model, card)
+    weights.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    return card

@@ -24,7 +24,7 @@ import torch
 from clients.train.config import TrainConfig
 from clients.train.datasets import load_dataset
 from clients.train.samples import Sample, sim_samples
-from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, INPUT_TOP, SegNet
+from service.backends.segnet import CLASSES, FAR_WINDOW, IGNORE, INPUT_SIZE, INPUT_TOP, SegNet
 
 BACKGROUND_WEIGHT = 0.3
 """The loss weight of a background pixel against a hazard's 1: hazards are a percent of the pixels, and at equal
@@ -222,6 +222,7 @@ def model_card(config: TrainConfig, state: State, seconds: float, held_out: dict
         "classes": list(CLASSES),
         "input_size": list(INPUT_SIZE),
         "input_top": INPUT_TOP,
+        "far_window": list(FAR_WINDOW),
         "inputs": "RGB; height above the fitted road plane (dm, clipped to [-2, 3]) and where it is known; 0 without",
         "confidence": "c_conf: the class's softmax probability, averaged over a region",
         "parameters": sum(parameter.numel() for parameter in state.model.parameters()),

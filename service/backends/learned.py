@@ -1,15 +1,19 @@
 """The learned segmenter (``ARAS_SEGMENTER=learned``): SegNet (``segnet``), trained on simulated frames only.
 
-The network runs at its small internal size. For each label asked for, the margin of its classes' probability
-over the best other class is resized to the frame, and its connected regions where that margin is positive become
-Segments, their confidence c_conf the labels' mean probability over the region. With
+The network runs at its small internal size, on the input window and, where the weights' card names one, on the
+far window too, at twice the scale (``segnet.FAR_WINDOW``); inside the far window its view replaces the input
+window's. For each label asked for, the margin of its classes' probability over the best other class is resized to
+the frame, and its connected regions where that margin is positive become Segments, their confidence c_conf the
+labels' mean probability over the region. With
 metric depth, the relief rule's potholes (``relief``) and the network's are merged: a region of their union is one
 pothole, with the higher of the two confidences, so a hole both find is never counted twice.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -19,7 +23,7 @@ import torch
 from service.backends.base import MetricDepth, Segment, SegmentRequest
 from service.backends.classical import cue_kinds
 from service.backends.relief import find_depressions
-from service.backends.segnet import CLASSES, fused_for_inference, input_rows, load_weights, model_inputs
+from service.backends.segnet import CLASSES, far_box, fused_for_inference, input_rows, load_weights, model_inputs
 from service.core.masks import frame_components
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segnet.pt"
@@ -63,26 +67,37 @@ class LearnedSegmenter:
     def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> None:
         loaded = load_weights(weights)  # a ModelLoadError naming the file fails the worker's load, so /readyz 503
         self.card = loaded.card
-        self.input_size, self.input_top = loaded.input_size, loaded.input_top
+        self.input_size, self.input_top, self.far_window = loaded.input_size, loaded.input_top, loaded.far_window
         self.device = torch.device(device)
         # Channels-last (NHWC) weights and inputs: the same outputs, in about a tenth less time on this CPU (its
         # convolution kernels are laid out for it, as cuDNN's are on a GPU).
         self.model = fused_for_inference(loaded.model).to(self.device, memory_format=torch.channels_last)
 
     @torch.inference_mode()
-    def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> np.ndarray:
-        """(frames, classes, h, w) float32 class probabilities over the input window, in one forward pass."""
-        inputs = np.stack(
-            [model_inputs(frame, height_above_plane(depth), self.input_size, self.input_top) for frame, depth in frames]
-        )
-        batch = torch.from_numpy(inputs).to(self.device, memory_format=torch.channels_last)
-        return self.model(batch).softmax(1).float().cpu().numpy()
+    def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> list[Views]:
+        """Each frame's class probabilities over its input window and far window, in one forward pass."""
+        inputs, boxes = [], []
+        for frame, depth in frames:
+            height = height_above_plane(depth)
+            inputs.append(model_inputs(frame, height, self.input_size, self.input_top))
+            if self.far_window is not None:
+                rows, cols = box = far_box(frame.shape[:2], self.far_window)
+                far_height = None if height is None else height[rows, cols]
+                inputs.append(model_inputs(frame[rows, cols], far_height, self.input_size, 0.0))
+                boxes.append(box)
+        batch = torch.from_numpy(np.stack(inputs)).to(self.device, memory_format=torch.channels_last)
+        probs = self.model(batch).softmax(1).float().cpu().numpy()
+        if self.far_window is None:
+            return [Views(window) for window in probs]
+        return [Views(probs[2 * index], (probs[2 * index + 1], box)) for index, box in enumerate(boxes)]
 
     def segment(self, frame: np.ndarray, labels: Sequence[str], depth: MetricDepth | None = None) -> list[Segment]:
         return self.segment_batch([SegmentRequest(frame, labels, depth)])[0]
 
     def row_scale(self, frame_shape: tuple[int, int]) -> float:
-        """The network's input rows over the frame's rows in its input window."""
+        """The network's input rows over the frame's rows in its input window. The far window has twice as many;
+        the sight limit (``service/core/sight.py``) reads the coarser, so it holds the bike's speed to a range the
+        input window alone resolves: conservative where the road ahead lies in the far window."""
         window = input_rows(frame_shape[0], self.input_top)
         return min(1.0, self.input_size[1] / max(window.stop - window.start, 1))
 
@@ -92,9 +107,34 @@ class LearnedSegmenter:
         found: list[list[Segment]] = [[] for _ in requests]
         if asked:
             probs = self.probabilities([(requests[index].frame, requests[index].depth) for index in asked])
-            for index, frame_probs in zip(asked, probs):
-                found[index] = _segments(requests[index], wanted[index], frame_probs, self.input_top)
+            for index, views in zip(asked, probs):
+                found[index] = _segments(requests[index], wanted[index], views, self.input_top)
         return found
+
+
+@dataclass(frozen=True)
+class Views:
+    """One frame's (classes, h, w) probabilities over its input window and, with a far window, over that."""
+
+    window: np.ndarray
+    far: tuple[np.ndarray, tuple[slice, slice]] | None = None
+    """The far window's probabilities and its rows and columns in the frame."""
+
+    def found(self, values: Callable[[np.ndarray], np.ndarray]) -> bool:
+        """Whether ``values`` of either view's probabilities is positive anywhere."""
+        return any((values(probs) > 0).any() for probs in (self.window, *(self.far or ())[:1]))
+
+    def at_frame(self, values: Callable[[np.ndarray], np.ndarray], shape: tuple[int, int], top: float) -> np.ndarray:
+        """``values`` of the probabilities, resized to a frame of ``shape``: the input window's below its ``top``
+        (0 above), the far window's inside it."""
+        rows = input_rows(shape[0], top)
+        size = (shape[1], rows.stop - rows.start)
+        frame = np.pad(cv2.resize(values(self.window), size, interpolation=cv2.INTER_LINEAR), ((rows.start, 0), (0, 0)))
+        if self.far is not None:
+            probs, (far_rows, far_cols) = self.far
+            far_size = (far_cols.stop - far_cols.start, far_rows.stop - far_rows.start)
+            frame[far_rows, far_cols] = cv2.resize(values(probs), far_size, interpolation=cv2.INTER_LINEAR)
+        return frame
 
 
 def height_above_plane(depth: MetricDepth | None) -> np.ndarray | None:
@@ -107,32 +147,37 @@ def height_above_plane(depth: MetricDepth | None) -> np.ndarray | None:
     return height
 
 
-def _segments(
-    request: SegmentRequest, wanted: dict[str, tuple[int, ...]], probs: np.ndarray, top: float
-) -> list[Segment]:
-    """One Segment per connected region of each wanted label's classes in a frame's (classes, h, w) ``probs``
-    of its input window (``top`` of its rows left out above it)."""
+def _segments(request: SegmentRequest, wanted: dict[str, tuple[int, ...]], views: Views, top: float) -> list[Segment]:
+    """One Segment per connected region of each wanted label's classes in a frame's probabilities ``views``
+    (``top`` of its rows left out above the input window)."""
     frame, depth = request.frame, request.depth
-    rows = input_rows(frame.shape[0], top)
-    size, above = (frame.shape[1], rows.stop - rows.start), ((rows.start, 0), (0, 0))
     segments = []
     for label, indices in wanted.items():
-        group = probs[list(indices)].sum(axis=0)
-        margin = group - np.delete(probs, indices, axis=0).max(axis=0)
+        group, margin = partial(_group, indices=indices), partial(_margin, indices=indices)
         relief = []
         if POTHOLE in indices and depth is not None:
             relief = [(hole.mask, hole.strength) for hole in find_depressions(depth)]
-        if (margin > 0).any():
+        if views.found(margin):
             # The margin over the best other class is resized, not the labels: region edges then fall between
             # the internal pixels. Only a label the network found anywhere is resized at all.
-            mask = np.pad(cv2.resize(margin, size, interpolation=cv2.INTER_LINEAR) > 0, above)
-            confidence = np.pad(cv2.resize(group, size, interpolation=cv2.INTER_LINEAR), above)
+            mask = views.at_frame(margin, frame.shape[:2], top) > 0
+            confidence = views.at_frame(group, frame.shape[:2], top)
         elif relief:
             mask, confidence = np.zeros(frame.shape[:2], dtype=bool), np.zeros(frame.shape[:2], np.float32)
         else:
             continue
         segments += [Segment(label, region, score) for region, score in _regions(mask, confidence, relief)]
     return segments
+
+
+def _group(probs: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
+    """The probability of any of a label's classes, per pixel of (classes, h, w) ``probs``."""
+    return probs[list(indices)].sum(axis=0)
+
+
+def _margin(probs: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
+    """How far the label's classes' probability is above the best other class's: positive where the label wins."""
+    return _group(probs, indices) - np.delete(probs, indices, axis=0).max(axis=0)
 
 
 def _regions(

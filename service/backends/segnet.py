@@ -43,6 +43,15 @@ where a hazard 20 m ahead is a few pixels tall. Signs and cones 20 m ahead stand
 bike leaned far over tilts the horizon, and the window's top corner on the low side then cuts the ground far off
 on that side). Measured on held-out seeds 10000-10009 against the whole frame at 192×112: IoU at 20 m or nearer
 up for every class (docs/SEGMENTER.md)."""
+FAR_WINDOW = (INPUT_TOP, 0.625, 0.25, 0.75)
+"""(top, bottom, left, right) of the far window, as shares of the frame's rows and columns: the middle half of the
+columns, from the input window's top to 5/8 of the rows. It is seen by the network as a second input of
+``INPUT_SIZE``, so at twice the input window's scale. A surface hazard 20 m ahead spans about ``f·h·L/d²`` rows,
+one or two at the generator's cameras, half that at the input window's scale: too few to segment. Every camera the
+generator draws (60-100° wide, pitched 2-10° down) has its horizon and the road beyond about 5 m in this box
+straight ahead; a bend's far side or a leaned horizon can leave it, and is then seen at the input window's scale
+alone. On tuning seeds 9000-9011 it raised the recall at 20 m from 0.62 to 0.77 (ideal depth) and from 0.42 to
+0.73 (RGB only); docs/SEGMENTER.md has the held-out figures."""
 HEIGHT_SCALE_M = 0.1
 HEIGHT_CLIP = (-2.0, 3.0)
 FORMAT = "aras-segnet-1"
@@ -98,6 +107,13 @@ def input_rows(height: int, top: float = INPUT_TOP) -> slice:
     return slice(round(top * height), height)
 
 
+def far_box(shape: tuple[int, int], window: tuple[float, float, float, float]) -> tuple[slice, slice]:
+    """The rows and columns of an image of ``shape`` (height, width) inside a far ``window`` (``FAR_WINDOW``)."""
+    height, width = shape
+    top, bottom, left, right = window
+    return slice(round(top * height), round(bottom * height)), slice(round(left * width), round(right * width))
+
+
 def model_labels(labels: np.ndarray, size: tuple[int, int] = INPUT_SIZE, top: float = INPUT_TOP) -> np.ndarray:
     """An (H, W) label image's input window at the network's size (nearest label, no blending of classes)."""
     return cv2.resize(labels[input_rows(labels.shape[0], top)], size, interpolation=cv2.INTER_NEAREST)
@@ -141,6 +157,12 @@ class Weights:
         """``INPUT_TOP`` of the run that made the weights (0, the whole frame, for a card that has none)."""
         return float(self.card.get("input_top", 0.0))
 
+    @property
+    def far_window(self) -> tuple[float, float, float, float] | None:
+        """``FAR_WINDOW`` as the card gives it; None (the input window alone) for a card that has none."""
+        window = self.card.get("far_window")
+        return None if window is None else (float(window[0]), float(window[1]), float(window[2]), float(window[3]))
+
 
 def save_weights(path: Path, model: SegNet, card: dict[str, Any]) -> None:
     """The weights (float16, half the file) with their card inside, written whole or not at all."""
@@ -167,9 +189,22 @@ def load_weights(path: str | Path, setting: str = "ARAS_SEGMENTER_WEIGHTS") -> W
     card = payload.get("card") or {}
     if tuple(card.get("classes", ())) != CLASSES:
         raise ModelLoadError(f"{where} has classes {card.get('classes')}, the service needs {list(CLASSES)}")
+    window = card.get("far_window")
+    if window is not None and not _is_window(window):
+        raise ModelLoadError(f"{where} has far_window {window}, not [top, bottom, left, right] shares of the frame")
     model = SegNet(int(payload["width"]))
     try:
         model.load_state_dict({key: value.float() for key, value in payload["state"].items()})
     except (RuntimeError, KeyError, AttributeError) as error:
         raise ModelLoadError(f"{where} does not fit the network: {error}") from error
     return Weights(model.eval(), card)
+
+
+def _is_window(window: object) -> bool:
+    """Whether ``window`` is a far window: [top, bottom, left, right], each pair ordered within [0, 1]."""
+    if not isinstance(window, list | tuple) or len(window) != 4:
+        return False
+    if not all(isinstance(share, int | float) and not isinstance(share, bool) for share in window):
+        return False
+    top, bottom, left, right = window
+    return 0 <= top < bottom <= 1 and 0 <= left < right <= 1

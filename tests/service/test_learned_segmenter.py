@@ -13,13 +13,14 @@ import torch
 
 from clients.sim.generate import generate_scenario
 from clients.sim.perception import LABELS, approach_frames
+from clients.sim.world import truth_label
 from clients.train.command import REGRESSION
-from clients.train.heldout import held_out_iou
+from clients.train.heldout import _found, held_out_iou
 from service.app import create_app
 from service.backends.base import MetricDepth, SegmentRequest
-from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter, _regions, claim_classes, label_classes
+from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter, Views, _regions, claim_classes, label_classes
 from service.backends.local_models import ModelLoadError
-from service.backends.segnet import CLASSES, SegNet, fused_for_inference, load_weights, save_weights
+from service.backends.segnet import CLASSES, SegNet, far_box, fused_for_inference, load_weights, save_weights
 from service.core.fusion import FusionWeights
 from service.engine import DeviceEngine, LabelledRisk, RiskmapJob, batched_kinds
 from service.imaging import encode_depth_png
@@ -103,6 +104,36 @@ def test_the_shipped_weights_keep_their_cards_iou_on_a_small_held_out_set(segmen
                 assert measured[sensor]["labels"][label]["iou"] == pytest.approx(row["iou"], abs=0.05), (sensor, label)
 
 
+def test_inside_the_far_window_its_view_replaces_the_input_windows():
+    shape, top, window = (80, 160), 0.25, (0.25, 0.625, 0.25, 0.75)
+    rows, cols = far_box(shape, window)
+    assert (rows, cols) == (slice(20, 50), slice(40, 120))
+    views = Views(np.full((2, 8, 16), 0.25, np.float32), (np.full((2, 8, 16), 0.75, np.float32), (rows, cols)))
+    frame = views.at_frame(lambda probs: probs[1], shape, top)
+    assert frame.shape == shape
+    assert (frame[:20] == 0).all()  # above the input window
+    assert (frame[rows, cols] == pytest.approx(0.75)) and (frame[50:] == pytest.approx(0.25))
+    assert (frame[rows, :40] == pytest.approx(0.25)) and (frame[rows, 120:] == pytest.approx(0.25))
+    assert views.found(lambda probs: probs[1] - 0.5) and not Views(views.window).found(lambda probs: probs[1] - 0.5)
+
+
+def test_the_far_window_finds_surface_hazards_twenty_metres_ahead_that_the_input_window_misses():
+    with_far = LearnedSegmenter()
+    without = LearnedSegmenter()
+    without.far_window = None
+    assert with_far.far_window is not None  # the shipped card names one
+    found = {"far": 0, "input window only": 0}
+    for seed in range(9000, 9006):  # tuning seeds, outside the training scenarios
+        scenario = generate_scenario(seed)
+        hazards = scenario.trial(0).world.hazards
+        for viewpoint, frame in approach_frames(scenario, 0, (20.0,), kinds=("pothole", "puddle", "gravel")):
+            truth, label = frame.instances == viewpoint.hazard + 1, truth_label(hazards[viewpoint.hazard])
+            for name, segmenter in (("far", with_far), ("input window only", without)):
+                scored = _found(truth, label, segmenter.segment(frame.image, LABELS))
+                found[name] += scored is not None and scored[1]
+    assert found["far"] > found["input window only"], found
+
+
 def test_batch_norms_folded_into_the_convs_give_the_same_logits():
     model = load_weights(DEFAULT_WEIGHTS).model
     inputs = torch.randn(2, 5, 64, 96)
@@ -142,6 +173,10 @@ def test_weights_that_do_not_load_or_have_other_classes_are_named(tmp_path):
     save_weights(other, SegNet(8), {"classes": ["background", "car"], "input_size": [64, 32]})
     with pytest.raises(ModelLoadError, match=r"other\.pt' has classes"):
         load_weights(other)
+    skewed = tmp_path / "skewed.pt"
+    save_weights(skewed, SegNet(8), {"classes": list(CLASSES), "input_size": [64, 32], "far_window": [0.6, 0.2, 0, 1]})
+    with pytest.raises(ModelLoadError, match=r"skewed\.pt' has far_window"):
+        load_weights(skewed)
 
 
 def test_readyz_stays_503_and_the_log_names_weights_that_do_not_load(tmp_path, caplog: pytest.LogCaptureFixture):

@@ -87,16 +87,17 @@ def test_ahead_is_measured_along_a_bend_from_the_bikes_front_to_the_hazards_reac
     assert ahead_m(bend, hazard, float(bx), float(by), BIKE) == pytest.approx(30.0 - 1.5 - 1.0, abs=1e-6)
 
 
-def test_the_oracle_sees_the_puddle_in_a_bend_sooner_than_the_full_method_and_passes_it():
-    """Our puddle in a bend: the full method's perception finds the water late or not whole; given the renderer's
-    masks through ``segments``, the same fusion and planner see it sooner and keep clear of it. Latency is charged
-    at a fixed 20 ms a request, so the result does not depend on how busy the machine is."""
+def test_the_oracle_sees_the_puddle_in_a_bend_no_later_than_the_full_method_and_passes_it():
+    """Our puddle in a bend: given the renderer's masks through ``segments``, the full method's fusion and planner
+    keep clear of it, and no perception maps it sooner (the learned segmenter's far window now maps it as early, at
+    the same frame). Latency is charged at a fixed 20 ms a request, so the result does not depend on how busy the
+    machine is."""
     scenario = SCENARIOS / "puddle-in-bend-leaned.json"
     settings = LoopSettings(latency=LatencyMode.parse("fixed:20"))
     oracle = run_sim(scenario, "oracle", trials=2, settings=settings)
     full = run_sim(scenario, "full", trials=2, settings=settings)
     assert oracle["success_rate"] == 1.0 and oracle["failure_causes"] == dict.fromkeys(oracle["failure_causes"], 0)
-    assert oracle["detection_range_m"]["puddle"] > full["detection_range_m"]["puddle"]
+    assert oracle["detection_range_m"]["puddle"] >= full["detection_range_m"]["puddle"]
 
 
 def test_aras_eval_benchmark_runs_the_held_out_scenarios_and_prints_one_table(tmp_path, capsys):

@@ -17,10 +17,18 @@ from service.settings import Settings
 SCENARIO = Path(__file__).parents[2] / "clients" / "sim" / "scenarios" / "paper-3-large-pothole-with-cone.json"
 
 
-@pytest.mark.parametrize(("ahead_m", "label"), [(8.0, "traffic cone"), (14.0, "traffic cone"), (30.0, "obstacle")])
-def test_a_cone_becomes_an_obstacle_at_its_place_on_the_ground(ahead_m: float, label: str):
-    """Near, the cone's colour names it; 30 m off, JPEG has washed its few orange pixels out, and depth alone
-    finds it standing."""
+@pytest.mark.parametrize(
+    ("ahead_m", "asked", "label"),
+    [
+        (8.0, ("traffic cone", "pothole"), "traffic cone"),
+        (30.0, ("traffic cone", "pothole"), "traffic cone"),
+        (14.0, ("pothole",), "obstacle"),
+        (30.0, ("pothole",), "obstacle"),
+    ],
+)
+def test_a_cone_becomes_an_obstacle_at_its_place_on_the_ground(ahead_m: float, asked: tuple[str, ...], label: str):
+    """Asked for, the segmenter names the cone (30 m off, through its far window); not asked for, depth alone finds
+    it standing, as an unnamed obstacle."""
     trial = load_scenario(SCENARIO).trial(0)
     cone = next(hazard for hazard in trial.world.hazards if hazard.kind == "cone")
     pothole = next(hazard for hazard in trial.world.hazards if hazard.kind == "pothole")
@@ -29,7 +37,7 @@ def test_a_cone_becomes_an_obstacle_at_its_place_on_the_ground(ahead_m: float, l
     )
     job = RiskmapJob(
         frame.image,
-        [LabelledRisk("traffic cone", 0.6), LabelledRisk("pothole", 0.6)],
+        [LabelledRisk(name, 0.6) for name in asked],
         FusionWeights(),
         frame.depth,
         frame.intrinsics,
