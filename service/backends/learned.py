@@ -114,26 +114,30 @@ class LearnedSegmenter:
 
 @dataclass(frozen=True)
 class Views:
-    """One frame's (classes, h, w) probabilities over its input window and, with a far window, over that."""
+    """One frame's values (class probabilities, or what is derived from them) over its input window and, with a far
+    window, over that."""
 
     window: np.ndarray
     far: tuple[np.ndarray, tuple[slice, slice]] | None = None
-    """The far window's probabilities and its rows and columns in the frame."""
+    """The far window's values and its rows and columns in the frame."""
 
-    def found(self, values: Callable[[np.ndarray], np.ndarray]) -> bool:
-        """Whether ``values`` of either view's probabilities is positive anywhere."""
-        return any((values(probs) > 0).any() for probs in (self.window, *(self.far or ())[:1]))
+    def map(self, values: Callable[[np.ndarray], np.ndarray]) -> Views:
+        """Each view's values mapped by ``values``, in the same views."""
+        return Views(values(self.window), None if self.far is None else (values(self.far[0]), self.far[1]))
 
-    def at_frame(self, values: Callable[[np.ndarray], np.ndarray], shape: tuple[int, int], top: float) -> np.ndarray:
-        """``values`` of the probabilities, resized to a frame of ``shape``: the input window's below its ``top``
-        (0 above), the far window's inside it."""
+    def any_positive(self) -> bool:
+        return bool((self.window > 0).any() or (self.far is not None and (self.far[0] > 0).any()))
+
+    def at_frame(self, shape: tuple[int, int], top: float) -> np.ndarray:
+        """The views resized to a frame of ``shape``: the input window's below its ``top`` (0 above), the far
+        window's inside it."""
         rows = input_rows(shape[0], top)
         size = (shape[1], rows.stop - rows.start)
-        frame = np.pad(cv2.resize(values(self.window), size, interpolation=cv2.INTER_LINEAR), ((rows.start, 0), (0, 0)))
+        frame = np.pad(cv2.resize(self.window, size, interpolation=cv2.INTER_LINEAR), ((rows.start, 0), (0, 0)))
         if self.far is not None:
-            probs, (far_rows, far_cols) = self.far
+            values, (far_rows, far_cols) = self.far
             far_size = (far_cols.stop - far_cols.start, far_rows.stop - far_rows.start)
-            frame[far_rows, far_cols] = cv2.resize(values(probs), far_size, interpolation=cv2.INTER_LINEAR)
+            frame[far_rows, far_cols] = cv2.resize(values, far_size, interpolation=cv2.INTER_LINEAR)
         return frame
 
 
@@ -153,15 +157,15 @@ def _segments(request: SegmentRequest, wanted: dict[str, tuple[int, ...]], views
     frame, depth = request.frame, request.depth
     segments = []
     for label, indices in wanted.items():
-        group, margin = partial(_group, indices=indices), partial(_margin, indices=indices)
+        margin = views.map(partial(_margin, indices=indices))
         relief = []
         if POTHOLE in indices and depth is not None:
             relief = [(hole.mask, hole.strength) for hole in find_depressions(depth)]
-        if views.found(margin):
+        if margin.any_positive():
             # The margin over the best other class is resized, not the labels: region edges then fall between
             # the internal pixels. Only a label the network found anywhere is resized at all.
-            mask = views.at_frame(margin, frame.shape[:2], top) > 0
-            confidence = views.at_frame(group, frame.shape[:2], top)
+            mask = margin.at_frame(frame.shape[:2], top) > 0
+            confidence = views.map(partial(_group, indices=indices)).at_frame(frame.shape[:2], top)
         elif relief:
             mask, confidence = np.zeros(frame.shape[:2], dtype=bool), np.zeros(frame.shape[:2], np.float32)
         else:

@@ -109,12 +109,13 @@ def test_inside_the_far_window_its_view_replaces_the_input_windows():
     rows, cols = far_box(shape, window)
     assert (rows, cols) == (slice(20, 50), slice(40, 120))
     views = Views(np.full((2, 8, 16), 0.25, np.float32), (np.full((2, 8, 16), 0.75, np.float32), (rows, cols)))
-    frame = views.at_frame(lambda probs: probs[1], shape, top)
+    frame = views.map(lambda probs: probs[1]).at_frame(shape, top)
     assert frame.shape == shape
     assert (frame[:20] == 0).all()  # above the input window
     assert (frame[rows, cols] == pytest.approx(0.75)) and (frame[50:] == pytest.approx(0.25))
     assert (frame[rows, :40] == pytest.approx(0.25)) and (frame[rows, 120:] == pytest.approx(0.25))
-    assert views.found(lambda probs: probs[1] - 0.5) and not Views(views.window).found(lambda probs: probs[1] - 0.5)
+    above_half = views.map(lambda probs: probs[1] - 0.5)
+    assert above_half.any_positive() and not Views(above_half.window).any_positive()
 
 
 def test_the_far_window_finds_surface_hazards_twenty_metres_ahead_that_the_input_window_misses():
