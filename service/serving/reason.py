@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -55,20 +56,24 @@ class Recalled:
     speed: float
     lean: float
 
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "reasoning": encode_reasoning(self.reasoning),
+            "answered_at": self.answered_at,
+            "speed": self.speed,
+            "lean": self.lean,
+        }
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> Recalled:
+        return cls(decode_reasoning(raw["reasoning"]), raw["answered_at"], raw["speed"], raw["lean"])
+
     def encode(self) -> bytes:
-        return json.dumps(
-            {
-                "reasoning": encode_reasoning(self.reasoning),
-                "answered_at": self.answered_at,
-                "speed": self.speed,
-                "lean": self.lean,
-            }
-        ).encode()
+        return json.dumps(self.as_dict()).encode()
 
     @classmethod
     def decode(cls, data: bytes) -> Recalled:
-        raw = json.loads(data)
-        return cls(decode_reasoning(raw["reasoning"]), raw["answered_at"], raw["speed"], raw["lean"])
+        return cls.from_dict(json.loads(data))
 
 
 async def any_state_key(services: Services, scene_id: str | None, frame_hash: int | None) -> str:

@@ -4,9 +4,10 @@ A VLM takes seconds; a risk map is made every 50 ms. So /riskmap waits for the r
 ``ARAS_REASON_WAIT_MS`` from the moment the scene's call started: the maps that come while it is still pending
 after that do not wait at all. On a miss it starts one background call (single flight in this process and, through the
 store's lock, across replicas) and maps meanwhile with the freshest answer it has: this scene's, else the stream's
-latest (``stream_id``), else the known vocabulary without a contextual term. Answers are kept per scene in any ride
-state, with the state they were given in and when: the risk is carried to the current state and fades with age
-(service/core/context.py). A degraded answer is not kept; the scene is not asked again for
+latest (``stream_id``), else the known vocabulary without a contextual term. A stream's kinds that the answer used
+does not name keep the risk of the stream's earlier answer that did (service/serving/stream_reasoning.py). Answers
+are kept per scene in any ride state, with the state they were given in and when: the risk is carried to the
+current state and fades with age (service/core/context.py). A degraded answer is not kept; the scene is not asked again for
 ``ARAS_REASON_RETRY_S``, so a reasoner that is down is not called once a frame.
 """
 
@@ -25,12 +26,17 @@ from service.cache.keys import perceptual_hash
 from service.core.context import Fading, in_state
 from service.serving.context import Deadline, ReasonContext, Services, Source
 from service.serving.reason import Recalled, any_state_key, call_reasoner
+from service.serving.stream_reasoning import StreamReasoning
 
 logger = logging.getLogger(__name__)
 
 MAX_BACKGROUND = 32
 """Background calls in flight in one replica; past it a miss starts none (and says so): a burst of new scenes
 must not queue unbounded work behind a slow model."""
+
+
+STREAM_KEY = "reason-stream-kinds:"
+"""The store's key prefix of a stream's StreamReasoning."""
 
 
 class AsyncReasoning:
@@ -69,9 +75,12 @@ class AsyncReasoning:
     async def _find(
         self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
     ) -> ReasonContext:
+        stream = await self._stream(services, stream_id)
         kept = await services.store.get(key)
         if kept is not None:
-            return self._recalled("reasoner", Recalled.decode(kept), speed, lean, key, cached=True, pending=False)
+            recalled = Recalled.decode(kept)
+            carried = [] if stream is None else stream.carried(recalled)
+            return self._recalled("reasoner", recalled, carried, speed, lean, key, cached=True, pending=False)
         failed = await services.store.get("reason-failed:" + key) is not None
         call = None if failed else self._start(services, key, frame, speed, lean, stream_id)
         task = None
@@ -87,19 +96,24 @@ class AsyncReasoning:
             answer = task.result() if done and not task.cancelled() else None
         services.metrics.reason_wait_seconds.observe(time.perf_counter() - started)
         if answer is not None:
-            return self._recalled("reasoner", answer, speed, lean, key, cached=False, pending=False)
+            carried = [] if stream is None else stream.carried(answer)
+            return self._recalled("reasoner", answer, carried, speed, lean, key, cached=False, pending=False)
         pending = task is not None and not task.done()
         degraded = failed or (task is not None and task.done())
-        latest = None if stream_id is None else await services.store.get("reason-stream:" + stream_id)
-        if latest is not None:
-            recalled = Recalled.decode(latest)
-            return self._recalled("stream", recalled, speed, lean, key, cached=True, pending=pending, degraded=degraded)
+        if stream is not None:
+            latest, earlier = stream.latest, list(stream.earlier)
+            return self._recalled("stream", latest, earlier, speed, lean, key, True, pending, degraded)
         return ReasonContext("vocabulary", [], 0.0, None, pending, degraded, False, key)
+
+    async def _stream(self, services: Services, stream_id: str | None) -> StreamReasoning | None:
+        kept = None if stream_id is None else await services.store.get(STREAM_KEY + stream_id)
+        return None if kept is None else StreamReasoning.decode(kept)
 
     def _recalled(
         self,
         source: Source,
         recalled: Recalled,
+        carried: list[Recalled],
         speed: float,
         lean: float,
         key: str,
@@ -107,15 +121,19 @@ class AsyncReasoning:
         pending: bool,
         degraded: bool = False,
     ) -> ReasonContext:
-        age_s = self.clock() - recalled.answered_at
-        asked = (recalled.speed, recalled.lean)
-        hazards = [
-            ReasonedHazard(h.label, in_state(h.label, h.risk, asked, (speed, lean)), h.reasoning)
-            for h in recalled.reasoning.hazards
-        ]
-        return ReasonContext(
-            source, hazards, self.fading.weight(age_s), max(age_s, 0.0) * 1e3, pending, degraded, cached, key
-        )
+        """The context of ``recalled`` and of the older answers' kinds it does not name (``carried``), in the state
+        (speed, lean). The map weighs the contextual term by ``recalled``'s age; an older answer's risks are scaled
+        by how much less its own age lets it count, so each kind fades with the answer that named it."""
+        now = self.clock()
+        age_s = now - recalled.answered_at
+        weight = self.fading.weight(age_s)
+        hazards = _in_state(recalled, speed, lean, 1.0, "")
+        for earlier in carried:
+            earlier_age_s = now - earlier.answered_at
+            share = min(self.fading.weight(earlier_age_s) / weight, 1.0) if weight > 0 else 1.0
+            why = f" (named by this stream's answer of {max(earlier_age_s, 0.0):.1f} s ago; counts {share:.2f})"
+            hazards += _in_state(earlier, speed, lean, share, why)
+        return ReasonContext(source, hazards, weight, max(age_s, 0.0) * 1e3, pending, degraded, cached, key)
 
     def _start(
         self, services: Services, key: str, frame: np.ndarray, speed: float, lean: float, stream_id: str | None
@@ -156,7 +174,9 @@ class AsyncReasoning:
                 await services.store.set("reason-failed:" + key, b"1", self.retry_s)
                 return None
             if stream_id is not None:
-                await services.store.set("reason-stream:" + stream_id, value, self.fading.max_age_s)
+                stream = await self._stream(services, stream_id)
+                kept = StreamReasoning(recalled) if stream is None else stream.after(recalled, self.fading.max_age_s)
+                await services.store.set(STREAM_KEY + stream_id, kept.encode(), self.fading.max_age_s)
         except Exception:  # the request that started the call is gone: nobody else would log it
             logger.exception("background reasoner call failed for %s", key)
             metrics.labels(outcome="failed").inc()
@@ -172,3 +192,12 @@ class AsyncReasoning:
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+
+
+def _in_state(recalled: Recalled, speed: float, lean: float, share: float, why: str) -> list[ReasonedHazard]:
+    """``recalled``'s hazards with their risk carried to the state (speed, lean) and scaled by ``share``."""
+    asked = (recalled.speed, recalled.lean)
+    return [
+        ReasonedHazard(h.label, share * in_state(h.label, h.risk, asked, (speed, lean)), h.reasoning + why)
+        for h in recalled.reasoning.hazards
+    ]

@@ -111,6 +111,33 @@ def test_a_new_scene_borrows_the_streams_latest_answer_while_its_own_is_pending(
         gate.set()
 
 
+def test_a_kind_the_scenes_answer_does_not_name_keeps_the_streams_earlier_risk(service, stub: Stub, sample: Sample):
+    """service/serving/stream_reasoning.py: scene b's answer names a puddle only; the pothole the segmenter still
+    maps keeps the risk scene a's answer gave it, fading with that answer's age."""
+    client, app = service
+    reasoning = app.state.services.reasoning
+    reasoning.clock = lambda: 1000.0
+    stub.script.append(answer(POTHOLE))
+    _map(client, sample, "scene-a")
+    _until_background(client, "answered", 1)
+    reasoning.clock = lambda: 1012.0
+    stub.script.append(answer({"hazards": [{"label": "puddle", "reasoning": "ahead", "risk": 0.5}], "summary": "-"}))
+    assert _map(client, sample, "scene-b")["reason"]["source"] == "stream"
+    _until_background(client, "answered", 2)
+    mapped = _map(client, sample, "scene-b")
+    reason = mapped["reason"]
+    assert (reason["source"], reason["weight"]) == ("reasoner", 1.0)
+    by_label = {hazard["label"]: hazard for hazard in reason["hazards"]}
+    assert by_label["puddle"]["risk"] == 0.5
+    # 12 s old, scene a's answer counts 0.5 ** ((12 - 2) / 10) of scene b's fresh one.
+    assert by_label["pothole"]["risk"] == pytest.approx(0.6 * 0.5)
+    assert "named by this stream's answer of 12.0 s ago" in by_label["pothole"]["reasoning"]
+    (pothole,) = [hazard for hazard in mapped["hazards"] if hazard["label"] == "pothole"]
+    assert pothole["vlm_score"] == pytest.approx(0.3)
+    other_stream = _map(client, sample, "scene-b", stream_id="bike-2")["reason"]["hazards"]
+    assert [hazard["label"] for hazard in other_stream] == ["puddle"]  # a stream carries only its own kinds
+
+
 def test_speed_conditions_the_answer_without_asking_again(service, stub: Stub, sample: Sample):
     client, _ = service
     stub.script.append(answer(POTHOLE))
