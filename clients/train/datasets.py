@@ -23,8 +23,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from clients.train.samples import Sample
-from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, model_inputs, model_labels
+from clients.train.samples import Sample, window_samples
+from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _COCO_NAMES = {**{name: index for index, name in enumerate(CLASSES)}, "cone": 5, "sign": 6}
@@ -35,7 +35,8 @@ class DatasetError(ValueError):
 
 
 def load_dataset(path: Path, size: tuple[int, int] = INPUT_SIZE) -> list[Sample]:
-    """Every sample of a dataset at ``path``: a COCO ``.json`` file or a label-PNG directory."""
+    """Every sample of a dataset at ``path`` (two an image, ``window_samples``): a COCO ``.json`` file or a label-PNG
+    directory."""
     if path.is_file() and path.suffix == ".json":
         return load_coco(path, size)
     if path.is_dir():
@@ -48,10 +49,6 @@ def _read_image(path: Path) -> np.ndarray:
     if image is None:
         raise DatasetError(f"{path}: missing or not a readable image")
     return image
-
-
-def _sample(image: np.ndarray, labels: np.ndarray, size: tuple[int, int]) -> Sample:
-    return Sample(model_inputs(image, None, size), model_labels(labels, size))
 
 
 def _id_lookup(root: Path) -> np.ndarray:
@@ -90,7 +87,7 @@ def load_label_pngs(root: Path, size: tuple[int, int] = INPUT_SIZE) -> list[Samp
         classes = lookup[labels]
         if not (root / "classes.json").exists() and np.any((classes == IGNORE) & (labels != IGNORE)):
             raise DatasetError(f"{label_path}: ids outside 0-{len(CLASSES) - 1} and 255 (add a classes.json)")
-        samples.append(_sample(image, classes, size))
+        samples += window_samples(image, None, classes, size)
     return samples
 
 
@@ -117,7 +114,7 @@ def load_coco(path: Path, size: tuple[int, int] = INPUT_SIZE) -> list[Sample]:
                     f"{path}: annotation {annotation.get('id')} of image {image_id} is malformed ({error!r})"
                 ) from error
             labels[mask] = value
-        samples.append(_sample(image, labels, size))
+        samples += window_samples(image, None, labels, size)
     if not samples:
         raise DatasetError(f"{path}: no images")
     return samples

@@ -99,8 +99,8 @@ class State:
     optimizer: torch.optim.Optimizer
     step: int = 0
     losses: list[float] = dataclasses.field(default_factory=list)
-    frames: int = 0
-    """Training samples the run draws from."""
+    samples: int = 0
+    """Training samples the run draws from (two a simulated frame: its input window and its far window)."""
 
 
 def new_state(config: TrainConfig) -> State:
@@ -115,7 +115,7 @@ def save_checkpoint(path: Path, state: State, config: TrainConfig) -> None:
         "config": dataclasses.asdict(config),
         "step": state.step,
         "losses": state.losses,
-        "frames": state.frames,
+        "samples": state.samples,
         "model": state.model.state_dict(),
         "optimizer": state.optimizer.state_dict(),
     }
@@ -133,8 +133,9 @@ def load_checkpoint(path: Path, config: TrainConfig) -> State:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
         saved = payload["config"]
-    except Exception as error:  # any unreadable file: named in the error
-        raise CheckpointError(f"{path}: not a training checkpoint ({error})") from error
+        progress = int(payload["step"]), list(payload["losses"]), int(payload["samples"])
+    except Exception as error:  # any unreadable file (or one of an older version): named in the error
+        raise CheckpointError(f"{path}: not a training checkpoint ({error!r})") from error
     mine = dataclasses.asdict(config)
     differs = [
         key for key in mine if key not in ("steps", "checkpoint_every", "threads") and saved.get(key) != mine[key]
@@ -144,7 +145,7 @@ def load_checkpoint(path: Path, config: TrainConfig) -> State:
     state = new_state(config)
     state.model.load_state_dict(payload["model"])
     state.optimizer.load_state_dict(payload["optimizer"])
-    state.step, state.losses, state.frames = int(payload["step"]), list(payload["losses"]), int(payload["frames"])
+    state.step, state.losses, state.samples = progress
     return state
 
 
@@ -210,7 +211,7 @@ def train(config: TrainConfig, checkpoint: Path, resume: bool = False, progress:
         return state
     data = build_data(config, progress)
     state = state or new_state(config)
-    state.frames = len(data.labels)
+    state.samples = len(data.labels)
     bar = Progress("train", config.steps, state.step) if progress else None
     return train_steps(state, data, config, config.steps, bar, checkpoint)
 
@@ -227,10 +228,11 @@ def model_card(config: TrainConfig, state: State, seconds: float, held_out: dict
         "confidence": "c_conf: the class's softmax probability, averaged over a region",
         "parameters": sum(parameter.numel() for parameter in state.model.parameters()),
         "training": {
-            "data": "procedurally generated simulator frames (clients/sim/generate.py), no real images"
+            "data": "procedurally generated simulator frames (clients/sim/generate.py), no real images; each frame's"
+            " input window and far window"
             + (f", plus user datasets {list(config.datasets)}" if config.datasets else ""),
             "scenario_seeds": [config.first_scenario, config.first_scenario + config.scenarios - 1],
-            "frames": state.frames,
+            "samples": state.samples,
             "steps_trained": state.step,
             "config": dataclasses.asdict(config),
             "final_loss": float(np.mean(state.losses[-50:])) if state.losses else None,

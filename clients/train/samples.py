@@ -14,12 +14,13 @@ from clients.sim.sensors import DEPTH_MODELS, sensed_depth
 from clients.sim.world import Hazard, truth_label
 from service.backends.base import MetricDepth
 from service.backends.learned import height_above_plane
-from service.backends.segnet import CLASSES, INPUT_SIZE, model_inputs, model_labels
+from service.backends.segnet import CLASSES, FAR_WINDOW, INPUT_SIZE, far_box, model_inputs, model_labels
 from service.core.camera import CameraMount, Intrinsics
 
-RENDER_SCALE = 2
+RENDER_SCALE = 3
 """Frames are rendered at this multiple of the internal size (not the scenario camera's 640–1280 pixels, which
-would cost several times more per frame) and area-downsampled like the service's frames."""
+would cost several times more per frame) and area-downsampled like the service's frames. At 3 the far window
+(``FAR_WINDOW``) is 336 × 142 pixels, downsampled to the network's 224 × 128 as a 640 × 360 camera's is."""
 
 
 @dataclass(frozen=True)
@@ -37,12 +38,13 @@ def class_map(instances: np.ndarray, hazards: tuple[Hazard, ...]) -> np.ndarray:
 
 
 def sim_samples(seed: int, count: int, size: tuple[int, int] = INPUT_SIZE) -> list[Sample]:
-    """``count`` frames of generated scenario ``seed`` (``sim_sample``); the scenario is generated once."""
+    """The samples of ``count`` frames of generated scenario ``seed`` (``sim_sample``, two a frame); the scenario
+    is generated once."""
     if seed >= TUNING_SEED_LIMIT:
         raise ValueError(f"scenario seed {seed} is held out (train only below {TUNING_SEED_LIMIT})")
     scenario = generate_scenario(seed)
     renderer = Renderer(*_camera(scenario, size))
-    return [sim_sample(scenario, renderer, index, size) for index in range(count)]
+    return [sample for index in range(count) for sample in sim_sample(scenario, renderer, index, size)]
 
 
 def _camera(scenario: Scenario, size: tuple[int, int]) -> tuple[Intrinsics, CameraMount]:
@@ -53,9 +55,12 @@ def _camera(scenario: Scenario, size: tuple[int, int]) -> tuple[Intrinsics, Came
     return Intrinsics.from_fov(width, height, math.radians(camera.fov_deg)), mount
 
 
-def sim_sample(scenario: Scenario, renderer: Renderer, index: int, size: tuple[int, int] = INPUT_SIZE) -> Sample:
+def sim_sample(
+    scenario: Scenario, renderer: Renderer, index: int, size: tuple[int, int] = INPUT_SIZE
+) -> tuple[Sample, Sample]:
     """Frame ``index`` of a scenario: a random trial (layout jitter, look, lighting), a random viewpoint 2–35 m
-    before one of its hazards (nearer ones likelier) (across both lanes, yawed and leaned), a random depth sensor."""
+    before one of its hazards (nearer ones likelier) (across both lanes, yawed and leaned), a random depth sensor.
+    Both of its windows (``window_samples``)."""
     rng = np.random.default_rng([scenario.seed, index, 25])
     trial = scenario.trial(int(rng.integers(scenario.trials)))
     world, road = trial.world, trial.world.road
@@ -69,6 +74,19 @@ def sim_sample(scenario: Scenario, renderer: Renderer, index: int, size: tuple[i
     # The sensor's noise follows the scenario camera's own focal length, not the smaller rendering's.
     sensor = DEPTH_MODELS[int(rng.integers(len(DEPTH_MODELS)))]
     depth = sensed_depth(sensor, frame.depth, frame.image, trial.intrinsics.fx, rng)
-    labels = model_labels(class_map(frame.instances, world.hazards), size)
     metric = None if depth is None else MetricDepth(depth, frame.intrinsics)
-    return Sample(model_inputs(frame.image, height_above_plane(metric), size), labels)
+    return window_samples(frame.image, height_above_plane(metric), class_map(frame.instances, world.hazards), size)
+
+
+def window_samples(
+    image: np.ndarray, height_m: np.ndarray | None, classes: np.ndarray, size: tuple[int, int] = INPUT_SIZE
+) -> tuple[Sample, Sample]:
+    """An (H, W, 3) BGR frame with its (H, W) height above the road plane (None: no depth) and class image, as the
+    service gives it to the network (service/backends/learned.py): its input window, and its far window
+    (``FAR_WINDOW``) at the larger scale."""
+    rows, cols = far_box(classes.shape[:2], FAR_WINDOW)
+    far_height = None if height_m is None else height_m[rows, cols]
+    return (
+        Sample(model_inputs(image, height_m, size), model_labels(classes, size)),
+        Sample(model_inputs(image[rows, cols], far_height, size, 0.0), model_labels(classes[rows, cols], size, 0.0)),
+    )

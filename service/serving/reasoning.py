@@ -7,8 +7,8 @@ store's lock, across replicas) and maps meanwhile with the freshest answer it ha
 latest (``stream_id``), else the known vocabulary without a contextual term. A stream's kinds that the answer used
 does not name keep the risk of the stream's earlier answer that did (service/serving/stream_reasoning.py). Answers
 are kept per scene in any ride state, with the state they were given in and when: the risk is carried to the
-current state and fades with age (service/core/context.py). A degraded answer is not kept; the scene is not asked again for
-``ARAS_REASON_RETRY_S``, so a reasoner that is down is not called once a frame.
+current state and fades with age (service/core/context.py). A degraded answer is not kept; the scene is not asked
+again for ``ARAS_REASON_RETRY_S``, so a reasoner that is down is not called once a frame.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from clients.train.datasets import DatasetError, load_dataset
-from service.backends.segnet import CLASSES, IGNORE, INPUT_SIZE, input_rows
+from service.backends.segnet import CLASSES, FAR_WINDOW, IGNORE, INPUT_SIZE, far_box, input_rows
 from service.cli import main
 
 SHAPE = (72, 128)
@@ -37,10 +37,12 @@ def _labels() -> np.ndarray:
 
 
 def test_label_png_pairs_give_the_classes_at_the_internal_size(tmp_path):
-    (sample,) = load_dataset(_label_pngs(tmp_path, _labels()))
-    assert sample.labels.shape == (INPUT_SIZE[1], INPUT_SIZE[0])
+    sample, far = load_dataset(_label_pngs(tmp_path, _labels()))  # each image's input window and far window
+    assert sample.labels.shape == far.labels.shape == (INPUT_SIZE[1], INPUT_SIZE[0])
     assert set(np.unique(sample.labels)) == {0, CLASSES.index("puddle"), IGNORE}
     assert not sample.inputs[3:].any()  # a user image has no depth
+    rows, cols = far_box(SHAPE, FAR_WINDOW)
+    assert set(np.unique(far.labels)) == set(np.unique(_labels()[rows, cols]))
 
 
 def test_a_classes_json_maps_a_datasets_own_ids(tmp_path):
@@ -48,7 +50,7 @@ def test_a_classes_json_maps_a_datasets_own_ids(tmp_path):
     labels[30:50, 30:70] = 42
     root = _label_pngs(tmp_path, labels)
     (root / "classes.json").write_text(json.dumps({"7": "background", "42": "gravel", "9": None}))
-    (sample,) = load_dataset(root)
+    sample, _ = load_dataset(root)
     assert set(np.unique(sample.labels)) == {0, CLASSES.index("gravel")}
 
 
@@ -92,7 +94,7 @@ def test_coco_polygons_and_uncompressed_rle_give_their_classes(tmp_path):
         {"id": 2, "image_id": 1, "category_id": 4, "segmentation": {"counts": runs, "size": list(SHAPE)}},
         {"id": 3, "image_id": 1, "category_id": 9, "segmentation": [[0, 60, 20, 60, 20, 70]]},
     ]
-    (sample,) = load_dataset(_coco(tmp_path, annotations))
+    sample, _ = load_dataset(_coco(tmp_path, annotations))
     assert set(np.unique(sample.labels)) == {0, CLASSES.index("pothole"), CLASSES.index("traffic cone")}
 
     top = input_rows(SHAPE[0]).start

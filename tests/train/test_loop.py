@@ -31,11 +31,15 @@ def data():
 
 def test_simulated_samples_are_the_same_for_the_same_seed_and_have_hazards():
     first, again = sim_samples(3, 2), sim_samples(3, 2)
+    assert len(first) == 4  # each frame's input window and far window, as the service gives both to the network
     for one, other in zip(first, again):
         assert (one.inputs == other.inputs).all() and (one.labels == other.labels).all()
     width, height = INPUT_SIZE
-    assert first[0].inputs.shape == (5, height, width) and first[0].labels.shape == (height, width)
-    assert first[0].labels.max() < len(CLASSES)
+    for sample in first:
+        assert sample.inputs.shape == (5, height, width) and sample.labels.shape == (height, width)
+        assert sample.labels.max() < len(CLASSES)
+    assert any((sample.labels > 0).any() for sample in first)
+    assert not (first[0].inputs == first[1].inputs).all()
 
 
 def test_held_out_scenario_seeds_are_refused():
