@@ -4,11 +4,11 @@ A VLM takes seconds; a risk map is made every 50 ms. So /riskmap waits for the r
 ``ARAS_REASON_WAIT_MS`` from the moment the scene's call started: the maps that come while it is still pending
 after that do not wait at all. On a miss it starts one background call (single flight in this process and, through the
 store's lock, across replicas) and maps meanwhile with the freshest answer it has: this scene's, else the stream's
-latest (``stream_id``), else the known vocabulary without a contextual term. A stream's kinds that the answer used
-does not name keep the risk of the stream's earlier answer that did (service/serving/stream_reasoning.py). Answers
-are kept per scene in any ride state, with the state they were given in and when: the risk is carried to the
-current state and fades with age (service/core/context.py). A degraded answer is not kept; the scene is not asked
-again for ``ARAS_REASON_RETRY_S``, so a reasoner that is down is not called once a frame.
+latest (``stream_id``), else the known vocabulary without a contextual term. A kind the answer used does not name
+keeps the risk that the stream's latest answer naming it gave (service/serving/stream_reasoning.py). Answers are
+kept per scene in any ride state, with the state they were given in and when: the risk is carried to the current
+state and fades with age (service/core/context.py). A degraded answer is not kept; the scene is not asked again for
+``ARAS_REASON_RETRY_S``, so a reasoner that is down is not called once a frame.
 """
 
 from __future__ import annotations
