@@ -14,7 +14,7 @@ from clients.sim.sensors import DEPTH_MODELS, sensed_depth
 from clients.sim.world import Hazard, truth_label
 from service.backends.base import MetricDepth
 from service.backends.learned import height_above_plane
-from service.backends.segnet import CLASSES, FAR_WINDOW, INPUT_SIZE, far_box, model_inputs, model_labels
+from service.backends.segnet import CLASSES, FAR_WINDOW, INPUT_SIZE, far_box, far_inputs, model_inputs, model_labels
 from service.core.camera import CameraMount, Intrinsics
 
 RENDER_SCALE = 3
@@ -85,8 +85,7 @@ def window_samples(
     service gives it to the network (service/backends/learned.py): its input window, and its far window
     (``FAR_WINDOW``) at the larger scale."""
     rows, cols = far_box(classes.shape[:2], FAR_WINDOW)
-    far_height = None if height_m is None else height_m[rows, cols]
     return (
         Sample(model_inputs(image, height_m, size), model_labels(classes, size)),
-        Sample(model_inputs(image[rows, cols], far_height, size, 0.0), model_labels(classes[rows, cols], size, 0.0)),
+        Sample(far_inputs(image, height_m, size, FAR_WINDOW), model_labels(classes[rows, cols], size, 0.0)),
     )

@@ -23,7 +23,15 @@ import torch
 from service.backends.base import MetricDepth, Segment, SegmentRequest
 from service.backends.classical import cue_kinds
 from service.backends.relief import find_depressions
-from service.backends.segnet import CLASSES, far_box, fused_for_inference, input_rows, load_weights, model_inputs
+from service.backends.segnet import (
+    CLASSES,
+    far_box,
+    far_inputs,
+    fused_for_inference,
+    input_rows,
+    load_weights,
+    model_inputs,
+)
 from service.core.masks import frame_components
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segnet.pt"
@@ -81,10 +89,8 @@ class LearnedSegmenter:
             height = height_above_plane(depth)
             inputs.append(model_inputs(frame, height, self.input_size, self.input_top))
             if self.far_window is not None:
-                rows, cols = box = far_box(frame.shape[:2], self.far_window)
-                far_height = None if height is None else height[rows, cols]
-                inputs.append(model_inputs(frame[rows, cols], far_height, self.input_size, 0.0))
-                boxes.append(box)
+                inputs.append(far_inputs(frame, height, self.input_size, self.far_window))
+                boxes.append(far_box(frame.shape[:2], self.far_window))
         batch = torch.from_numpy(np.stack(inputs)).to(self.device, memory_format=torch.channels_last)
         probs = self.model(batch).softmax(1).float().cpu().numpy()
         if self.far_window is None:

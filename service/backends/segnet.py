@@ -114,6 +114,15 @@ def far_box(shape: tuple[int, int], window: tuple[float, float, float, float]) -
     return slice(round(top * height), round(bottom * height)), slice(round(left * width), round(right * width))
 
 
+def far_inputs(
+    frame: np.ndarray, height_m: np.ndarray | None, size: tuple[int, int], window: tuple[float, float, float, float]
+) -> np.ndarray:
+    """``model_inputs`` of a frame's far ``window`` (``FAR_WINDOW``): its box at the network's size, so at a larger
+    scale than the input window. Training and serving both make the far view here."""
+    rows, cols = far_box(frame.shape[:2], window)
+    return model_inputs(frame[rows, cols], None if height_m is None else height_m[rows, cols], size, 0.0)
+
+
 def model_labels(labels: np.ndarray, size: tuple[int, int] = INPUT_SIZE, top: float = INPUT_TOP) -> np.ndarray:
     """An (H, W) label image's input window at the network's size (nearest label, no blending of classes)."""
     return cv2.resize(labels[input_rows(labels.shape[0], top)], size, interpolation=cv2.INTER_NEAREST)
