@@ -7,7 +7,9 @@ scenarios, not the trials, are what varies), at the depth sensor model of the lo
 
 The table gives, per method, success (no hazard touched), mean exposure and clearance, the share of trials that
 left the asphalt, and the failure causes of clients/sim/attribution.py; then per hazard kind, the share of its
-hazards each method kept clear of, with the median distance at which they were first on a risk map.
+hazards each method kept clear of, with the median distance at which they were first on a risk map; then success
+by layout type (clients/sim/layouts.py). The JSON report also has every trial's record: seed, method, success,
+failure cause and layout types, so two runs can be compared scenario by scenario.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from collections.abc import Sequence
 from clients.sim.attribution import CAUSES
 from clients.sim.generate import HELD_OUT_SEEDS, generate_scenario
 from clients.sim.latency import LatencyMode, action_cell, latency_summary
+from clients.sim.layouts import LAYOUTS, layout_types
 from clients.sim.loop import ALL_METHODS, LoopSettings, Method, TrialOutcome
 from clients.sim.run import drive_cells, service_urls
 from clients.sim.world import truth_label
@@ -46,8 +49,23 @@ def run_benchmark(
         label = "aras eval --benchmark" if progress else None
         outcomes = drive_cells(bases, cells, jobs, settings, progress_label=label)
     by_method: dict[str, list[TrialOutcome]] = {method: [] for method in methods}
-    for (_, method, _), cell in zip(cells, outcomes):
+    layouts: dict[str, list[tuple[str, ...]]] = {method: [] for method in methods}
+    trials_run: list[dict[str, object]] = []
+    for (scenario, method, _), cell in zip(cells, outcomes):
         by_method[method].extend(cell)
+        types = layout_types(scenario)
+        layouts[method].extend([types] * len(cell))
+        trials_run += [
+            {
+                "seed": scenario.seed,
+                "method": method,
+                "trial": index,
+                "success": outcome.metrics.success,
+                "cause": outcome.attribution.cause,
+                "layouts": list(types),
+            }
+            for index, outcome in enumerate(cell)
+        ]
     return {
         "benchmark": {
             "seeds": [seeds[0], seeds[-1]],
@@ -55,7 +73,24 @@ def run_benchmark(
             "trials_per_scenario": trials,
             "depth": settings.depth,
         },
-        "methods": {method: method_summary(results, settings.latency) for method, results in by_method.items()},
+        "methods": {
+            method: {**method_summary(results, settings.latency), "by_layout": by_layout(results, layouts[method])}
+            for method, results in by_method.items()
+        },
+        "trials": trials_run,
+    }
+
+
+def by_layout(outcomes: Sequence[TrialOutcome], types: Sequence[tuple[str, ...]]) -> dict[str, dict[str, float]]:
+    """Success per layout type over the trials of that type (``types[i]``: trial i's), for the types present."""
+    found: dict[str, list[bool]] = {}
+    for outcome, layouts in zip(outcomes, types, strict=True):
+        for layout in layouts:
+            found.setdefault(layout, []).append(outcome.metrics.success)
+    return {
+        layout: {"trials": len(found[layout]), "success_rate": statistics.fmean(found[layout])}
+        for layout in LAYOUTS
+        if layout in found
     }
 
 
@@ -129,4 +164,13 @@ def benchmark_table(report: dict[str, object]) -> str:
             seen = "" if distance is None else f" ({distance:.0f} m)"
             cells.append(f"{kind['avoided_rate']:.0%}{seen}".rjust(16))
         lines.append(f"{label + f' (n={count})':<26}" + "".join(cells))
+    lines.append("success by layout type (a scenario may be several)")
+    lines.append(f"{'layout':<26}" + "".join(f"{method:>16}" for method in methods))
+    for layout in LAYOUTS:
+        found = [summary["by_layout"].get(layout) for summary in methods.values()]  # type: ignore[attr-defined]
+        if not any(found):
+            continue
+        count = next(entry["trials"] for entry in found if entry)
+        cells = [f"{'-':>16}" if entry is None else f"{entry['success_rate']:.0%}".rjust(16) for entry in found]
+        lines.append(f"{layout + f' (n={count})':<26}" + "".join(cells))
     return "\n".join(lines)

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from clients.sim.attribution import Sighting, ahead_m, attribute, map_coverage, summarize
+from clients.sim.generate import generate_scenario
 from clients.sim.latency import LatencyMode
+from clients.sim.layouts import layout_types
 from clients.sim.loop import LoopSettings
 from clients.sim.run import run_sim
 from clients.sim.world import Hazard, Road
@@ -114,3 +116,13 @@ def test_aras_eval_benchmark_runs_the_held_out_scenarios_and_prints_one_table(tm
         assert sum(summary["failure_causes"].values()) == 1 - summary["success_rate"]
         assert summary["latency"]["charged"] and summary["latency"]["mode"] == "fixed:20"
     assert report["methods"]["dwa"]["failure_causes"]["perception-miss"] == 0
+    # Every trial's record, and success by the scenario's layout types, agree with the method's figures.
+    layouts = list(layout_types(generate_scenario(10000)))
+    assert [(t["seed"], t["method"], t["layouts"]) for t in report["trials"]] == [
+        (10000, method, layouts) for method in ("dwa", "no-vlm", "full", "oracle")
+    ]
+    for trial in report["trials"]:
+        summary = report["methods"][trial["method"]]
+        assert trial["success"] == summary["success_rate"]
+        assert summary["by_layout"] == {layout: {"trials": 1, "success_rate": trial["success"]} for layout in layouts}
+    assert "success by layout type" in out and f"\n{layouts[0]} (n=1)" in out
