@@ -21,6 +21,7 @@ import platform
 import statistics
 import time
 import uuid
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -30,9 +31,7 @@ import torch
 
 from clients.loadtest.arrivals import poisson_schedule
 from clients.loadtest.payloads import LoadRequest, Payloads, render_shots, request_source
-from clients.loadtest.rawhttp import saturate, serialize
-from clients.loadtest.report import summarize
-from clients.loadtest.runner import client_for, run_open_loop, send
+from clients.loadtest.rawhttp import open_loop, saturate, sequential, serialize
 from service.bench.http import median_ms
 from service.bench.plan_path import plan_path_stages
 from service.bench.planner import CASES, HEIGHT, WIDTH, benchmark_hazards, fusion_benchmark, run_planner_benchmark
@@ -122,6 +121,10 @@ def _single_flight(url: str, client: httpx.Client, payloads: Payloads) -> Figure
     )
 
 
+def _non_2xx(statuses: Counter[int]) -> dict[str, int]:
+    return {str(status): count for status, count in statuses.items() if status != 200}
+
+
 def _saturation(url: str, payloads: Payloads, ids: list[str], connections: int, seconds: float) -> Figure:
     """/plan and /livez each driven flat out by ``connections`` keep-alive connections for ``seconds``."""
     requests = {
@@ -134,7 +137,7 @@ def _saturation(url: str, payloads: Payloads, ids: list[str], connections: int, 
         statuses = asyncio.run(saturate(url, raw, connections, seconds))
         elapsed = time.perf_counter() - started
         rps[name] = statuses[200] / elapsed
-        other[name] = {str(status): count for status, count in statuses.items() if status != 200}
+        other[name] = _non_2xx(statuses)
     return Figure(
         "plan_saturated_vs_livez",
         f"/plan 2xx throughput over /livez's, {connections} connections flat out, {seconds:g} s each",
@@ -152,33 +155,32 @@ def _saturation(url: str, payloads: Payloads, ids: list[str], connections: int, 
 
 async def _open_loop(url: str, payloads: Payloads, ids: list[str], rate_rps: float, requests: int) -> list[Figure]:
     """/plan at ``rate_rps`` (Poisson arrivals, latency from each request's intended send), against the same
-    client's concurrency-1 p50 (each request sent when the last has answered)."""
+    client's concurrency-1 p50 (each request sent when the last has answered). The client is the bare keep-alive
+    one the saturated rate is measured with: through httpx its own CPU would load the server's two cores."""
     source = request_source("plan", payloads, ids)
-    async with client_for(url, None, 60.0) as client:
-        for index in range(20):  # warm-up
-            await send(client, source(index))
-        sequential = []
-        for index in range(requests):
-            started = time.perf_counter()
-            await send(client, source(index))
-            sequential.append(time.perf_counter() - started)
-        duration_s = max(3.0, requests / rate_rps)
-        tally = await run_open_loop(client, source, poisson_schedule(rate_rps, duration_s), rate_rps, 1e3)
-    report = summarize(tally)
-    c1 = statistics.median(sequential) * 1e3
+    schedule = poisson_schedule(rate_rps, max(3.0, requests / rate_rps))
+    raw = [serialize(url, source(index)) for index in range(max(requests, len(schedule)))]
+    await sequential(url, raw[:20])  # warm-up
+    alone = await sequential(url, raw[:requests])
+    loaded = await open_loop(url, raw[: len(schedule)], schedule)
+    c1 = alone.latency.quantile_ms(0.5)
+    p50, p99 = loaded.latency.quantile_ms(0.5), loaded.latency.quantile_ms(0.99)
     detail = {
         "offered_rps": round(rate_rps, 1),
-        "requests": report["requests"],
-        "open_loop_p50_ms": report["p50_ms"],
-        "open_loop_p99_ms": report["p99_ms"],
-        "concurrency_1_p50_ms": round(c1, 3),
-        "send_lag_p99_ms": report["send_lag_p99_ms"],  # how late the client itself sent: its own share
-        "errors_by_class": report["errors_by_class"],
+        "requests": loaded.latency.count,
+        "open_loop_p50_ms": p50,
+        "open_loop_p99_ms": p99,
+        "concurrency_1_p50_ms": c1,
+        "send_lag_p99_ms": loaded.send_lag.quantile_ms(0.99),  # how late the client itself sent: its own share
+        "connections": loaded.connections,
+        "non_2xx": {
+            str(status): count for status, count in (alone.statuses + loaded.statuses).items() if status != 200
+        },
     }
-    what = "/plan open loop at half the saturated /plan rate, {} over the concurrency-1 p50 (same client)"
+    what = "/plan open loop at half the saturated /plan rate, {} over the concurrency-1 p50 (same bare client)"
     return [
-        Figure("plan_open_loop_p50_ratio", what.format("p50"), report["p50_ms"] / c1, "ratio", 1.5, detail=detail),
-        Figure("plan_open_loop_p99_ratio", what.format("p99"), report["p99_ms"] / c1, "ratio", 4.0, detail=detail),
+        Figure("plan_open_loop_p50_ratio", what.format("p50"), p50 / c1, "ratio", 1.5, detail=detail),
+        Figure("plan_open_loop_p99_ratio", what.format("p99"), p99 / c1, "ratio", 4.0, detail=detail),
     ]
 
 

@@ -29,6 +29,20 @@ class VirtualClock:
 
 def fake_app(clock: VirtualClock) -> FastAPI:
     app = FastAPI()
+    arrived: dict[str, list[asyncio.Event]] = {}
+
+    @app.get("/gather/{group}/{count}")
+    async def gather(group: str, count: int) -> dict[str, bool]:
+        """Answers no request of ``group`` until ``count`` of them are waiting at once: a client that sends them
+        one after another, on one connection, never gets an answer."""
+        events = arrived.setdefault(group, [])
+        events.append(asyncio.Event())
+        mine = events[-1]
+        if len(events) == count:
+            for event in events:
+                event.set()
+        await mine.wait()
+        return {"ok": True}
 
     @app.get("/work/{ms}")
     async def work(ms: float) -> dict[str, bool]:
