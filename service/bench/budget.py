@@ -173,9 +173,7 @@ async def _open_loop(url: str, payloads: Payloads, ids: list[str], rate_rps: flo
         "concurrency_1_p50_ms": c1,
         "send_lag_p99_ms": loaded.send_lag.quantile_ms(0.99),  # how late the client itself sent: its own share
         "connections": loaded.connections,
-        "non_2xx": {
-            str(status): count for status, count in (alone.statuses + loaded.statuses).items() if status != 200
-        },
+        "non_2xx": _non_2xx(alone.statuses + loaded.statuses),
     }
     what = "/plan open loop at half the saturated /plan rate, {} over the concurrency-1 p50 (same bare client)"
     return [
