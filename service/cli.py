@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import signal
 import sys
 import threading
 from collections.abc import Sequence
@@ -180,6 +181,10 @@ def _check_arguments(args: argparse.Namespace) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     tune_allocator()
+    if args.command != "serve" and threading.current_thread() is threading.main_thread():
+        # A command's services and job processes are stopped by its finally blocks; SIGTERM (kill, pkill, a CI
+        # timeout) would end the process without them and leave the replicas it started running.
+        signal.signal(signal.SIGTERM, lambda signum, _: sys.exit(128 + signum))
     try:
         _check_arguments(args)
         return _run(args)

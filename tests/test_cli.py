@@ -1,6 +1,11 @@
 import json
 import os
+import select
+import signal
 import socket
+import subprocess
+import sys
+import time
 
 import pytest
 from fastapi import FastAPI
@@ -180,3 +185,53 @@ def test_bench_reasoner_reports_both_services_and_the_slow_ones_waits(capsys, mo
     assert reasoner["background_started"] >= 1
     # ARAS_REASON_WAIT_MS = 30: however loaded the host, no /riskmap waited anywhere near the VLM's 2 s.
     assert reasoner["longest_wait_within_s"] <= 1.0
+
+
+def _stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state, parent, ...); None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def _alive(pid: int) -> bool:
+    fields = _stat(pid)
+    return fields is not None and fields[0] != "Z"
+
+
+def _children(pid: int) -> list[int]:
+    """The live processes whose parent is ``pid`` (from /proc: Linux)."""
+    return [
+        int(entry)
+        for entry in os.listdir("/proc")
+        if entry.isdigit() and _alive(int(entry)) and (_stat(int(entry)) or ["", "0"])[1] == str(pid)
+    ]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads child processes from /proc")
+def test_sigterm_stops_the_services_a_command_started(tmp_path):
+    """``kill`` of an ``aras eval`` must not leave the replica it started running (its finally blocks stop it)."""
+    command = [sys.executable, "-m", "service.cli", "eval", "--benchmark", "--count", "20", "--methods", "full"]
+    command += ["--jobs", "1", "--latency", "none", "--out", str(tmp_path)]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        seen, deadline = b"", time.monotonic() + 120.0
+        while b"aras eval --benchmark: [" not in seen:  # the progress bar: its service is up and driving
+            assert time.monotonic() < deadline and process.poll() is None, seen.decode(errors="replace")
+            if select.select([process.stderr], [], [], 1.0)[0]:
+                seen += os.read(process.stderr.fileno(), 4096)
+        replicas = _children(process.pid)
+        assert replicas, "the eval started no service of its own"
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 30.0  # each replica was told to stop; it may take a moment to exit
+        while alive := [pid for pid in replicas if _alive(pid)]:
+            assert time.monotonic() < deadline, f"replicas {alive} outlived the eval"
+            time.sleep(0.05)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        process.stderr.close()
