@@ -196,18 +196,14 @@ def _stat(pid: int) -> list[str] | None:
         return None
 
 
-def _alive(pid: int) -> bool:
-    fields = _stat(pid)
+def _alive(fields: list[str] | None) -> bool:
     return fields is not None and fields[0] != "Z"
 
 
 def _children(pid: int) -> list[int]:
     """The live processes whose parent is ``pid`` (from /proc: Linux)."""
-    return [
-        int(entry)
-        for entry in os.listdir("/proc")
-        if entry.isdigit() and _alive(int(entry)) and (_stat(int(entry)) or ["", "0"])[1] == str(pid)
-    ]
+    stats = {int(entry): _stat(int(entry)) for entry in os.listdir("/proc") if entry.isdigit()}
+    return [child for child, fields in stats.items() if _alive(fields) and fields[1] == str(pid)]
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads child processes from /proc")
@@ -227,7 +223,7 @@ def test_sigterm_stops_the_services_a_command_started(tmp_path):
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=60) == 128 + signal.SIGTERM
         deadline = time.monotonic() + 30.0  # each replica was told to stop; it may take a moment to exit
-        while alive := [pid for pid in replicas if _alive(pid)]:
+        while alive := [pid for pid in replicas if _alive(_stat(pid))]:
             assert time.monotonic() < deadline, f"replicas {alive} outlived the eval"
             time.sleep(0.05)
     finally:
