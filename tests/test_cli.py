@@ -1,3 +1,4 @@
+import contextlib
 import json
 import os
 import select
@@ -208,26 +209,31 @@ def _children(pid: int) -> list[int]:
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads child processes from /proc")
 def test_sigterm_stops_the_services_a_command_started(tmp_path):
-    """``kill`` of an ``aras eval`` must not leave the replica it started running (its finally blocks stop it)."""
+    """``kill`` of an ``aras eval`` must not leave the replicas and job processes it started running (its finally
+    blocks stop them)."""
     command = [sys.executable, "-m", "service.cli", "eval", "--benchmark", "--count", "20", "--methods", "full"]
-    command += ["--jobs", "1", "--latency", "none", "--out", str(tmp_path)]
+    command += ["--jobs", "2", "--latency", "none", "--out", str(tmp_path)]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    started: list[int] = []
     try:
         seen, deadline = b"", time.monotonic() + 120.0
         while b"aras eval --benchmark: [" not in seen:  # the progress bar: its service is up and driving
             assert time.monotonic() < deadline and process.poll() is None, seen.decode(errors="replace")
             if select.select([process.stderr], [], [], 1.0)[0]:
                 seen += os.read(process.stderr.fileno(), 4096)
-        replicas = _children(process.pid)
-        assert replicas, "the eval started no service of its own"
+        started += _children(process.pid)
+        assert len(started) >= 3, f"the eval started {started}: not its service and two job processes"
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=60) == 128 + signal.SIGTERM
-        deadline = time.monotonic() + 30.0  # each replica was told to stop; it may take a moment to exit
-        while alive := [pid for pid in replicas if _alive(_stat(pid))]:
-            assert time.monotonic() < deadline, f"replicas {alive} outlived the eval"
+        deadline = time.monotonic() + 30.0  # each was told to stop; it may take a moment to exit
+        while alive := [pid for pid in started if _alive(_stat(pid))]:
+            assert time.monotonic() < deadline, f"processes {alive} outlived the eval"
             time.sleep(0.05)
     finally:
         if process.poll() is None:
             process.kill()
             process.wait()
         process.stderr.close()
+        for pid in started:  # where the test failed, what outlived the eval does not outlive the test
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
