@@ -72,7 +72,7 @@ def build_segmenter(settings: Settings, device: str) -> Segmenter:
 
         return GroundedSamSegmenter(str(settings.gdino_path), str(settings.sam_path), device)
     if settings.segmenter == "learned":
-        return LearnedSegmenter(settings.segmenter_weights or DEFAULT_WEIGHTS, device)
+        return LearnedSegmenter(settings.segmenter_weights or DEFAULT_WEIGHTS, device, settings.segmenter_precision)
     return ClassicalSegmenter()
 
 

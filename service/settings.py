@@ -8,6 +8,9 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+Precision = Literal["auto", "float32", "bfloat16"]
+"""A network's arithmetic (``ARAS_SEGMENTER_PRECISION``)."""
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="ARAS_", extra="forbid", frozen=True)
@@ -79,6 +82,9 @@ class Settings(BaseSettings):
     segmenter_weights: str | None = None
     """A weights file for ``learned`` (``aras train segmenter``); default: the shipped one. Checked when the workers
     load: weights that do not load or have other classes keep /readyz at 503, and the log names the file."""
+    segmenter_precision: Precision = "auto"
+    """The ``learned`` network's arithmetic. ``auto``: bfloat16 on a CPU that computes it natively (AVX512-BF16 or
+    AMX), the network in about 0.76× its float32 time at the same labels; float32 elsewhere, a GPU included."""
     gdino_path: str | None = None
     """Local directory of a Grounding DINO checkpoint (transformers format)."""
     sam_path: str | None = None

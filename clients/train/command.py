@@ -76,7 +76,8 @@ def score_card(weights: Path, model: SegNet, card: dict[str, Any], held_out: int
     from service.backends.segnet import save_weights
 
     save_weights(weights, model, card)  # written first so the held-out scoring runs the saved weights
-    segmenter = LearnedSegmenter(weights)
+    # Scored in float32, the reference a served bfloat16 network is held to (tests/service/test_learned_segmenter.py).
+    segmenter = LearnedSegmenter(weights, precision="float32")
     card = dict(card)
     if held_out:
         card["held_out"] = held_out_iou(segmenter, HELD_OUT_SEEDS[:held_out])

@@ -33,6 +33,7 @@ from service.backends.segnet import (
     model_inputs,
 )
 from service.core.masks import frame_components
+from service.settings import Precision
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segnet.pt"
 """The shipped weights, trained on simulated frames only; their model card is ``segnet.json`` beside them."""
@@ -72,14 +73,18 @@ class LearnedSegmenter:
 
     name = "segnet (trained on simulated frames only)"
 
-    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> None:
+    def __init__(
+        self, weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu", precision: Precision = "auto"
+    ) -> None:
         loaded = load_weights(weights)  # a ModelLoadError naming the file fails the worker's load, so /readyz 503
         self.card = loaded.card
         self.input_size, self.input_top, self.far_window = loaded.input_size, loaded.input_top, loaded.far_window
         self.device = torch.device(device)
+        self.dtype = inference_dtype(self.device, precision)
         # Channels-last (NHWC) weights and inputs: the same outputs, in about a tenth less time on this CPU (its
         # convolution kernels are laid out for it, as cuDNN's are on a GPU).
-        self.model = fused_for_inference(loaded.model).to(self.device, memory_format=torch.channels_last)
+        model = fused_for_inference(loaded.model)
+        self.model = model.to(self.device, self.dtype, memory_format=torch.channels_last)
 
     @torch.inference_mode()
     def probabilities(self, frames: Sequence[tuple[np.ndarray, MetricDepth | None]]) -> list[Views]:
@@ -91,8 +96,8 @@ class LearnedSegmenter:
             if self.far_window is not None:
                 inputs.append(far_inputs(frame, height, self.input_size, self.far_window))
                 boxes.append(far_box(frame.shape[:2], self.far_window))
-        batch = torch.from_numpy(np.stack(inputs)).to(self.device, memory_format=torch.channels_last)
-        probs = self.model(batch).softmax(1).float().cpu().numpy()
+        batch = torch.from_numpy(np.stack(inputs)).to(self.device, self.dtype, memory_format=torch.channels_last)
+        probs = self.model(batch).softmax(1).cpu().numpy()  # the logits come out in float32 at any precision
         if self.far_window is None:
             return [Views(window) for window in probs]
         return [Views(probs[2 * index], (probs[2 * index + 1], box)) for index, box in enumerate(boxes)]
@@ -116,6 +121,17 @@ class LearnedSegmenter:
             for index, views in zip(asked, probs):
                 found[index] = _segments(requests[index], wanted[index], views, self.input_top)
         return found
+
+
+def inference_dtype(device: torch.device, precision: Precision) -> torch.dtype:
+    """The network's precision on ``device``. ``auto`` is bfloat16 on a CPU that computes it natively (AVX512-BF16
+    or AMX), where the convolutions take about 0.6× their float32 time at the same labels (docs/SEGMENTER.md), and
+    float32 elsewhere: a CPU without it only emulates bfloat16, slower than float32, and a GPU runs the float32 the
+    weights were scored in."""
+    if precision != "auto":
+        return getattr(torch, precision)
+    native = device.type == "cpu" and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    return torch.bfloat16 if native else torch.float32
 
 
 @dataclass(frozen=True)

@@ -83,8 +83,8 @@ class SegNet(nn.Module):
         d1 = self.down1(x)
         d2 = self.down2(d1)
         d3 = self.down3(d2)
-        u2 = self.up2(torch.cat([_resize(d3, d2), d2], 1))
-        u1 = self.up1(torch.cat([_resize(u2, d1), d1], 1))
+        u2 = self.up2(torch.cat([_resize(d3, d2).to(d2.dtype), d2], 1))
+        u1 = self.up1(torch.cat([_resize(u2, d1).to(d1.dtype), d1], 1))
         return _resize(self.head(u1), x)
 
 
@@ -99,7 +99,9 @@ def fused_for_inference(model: SegNet) -> SegNet:
 
 
 def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return nn.functional.interpolate(x, size=like.shape[-2:], mode="bilinear")
+    """``x`` upsampled bilinearly to ``like``'s size, in float32 whatever ``x``'s precision: on this CPU the
+    bfloat16 kernel takes twice the float32 one's time, and the logits leave the network in float32."""
+    return nn.functional.interpolate(x.float(), size=like.shape[-2:], mode="bilinear")
 
 
 def input_rows(height: int, top: float = INPUT_TOP) -> slice:

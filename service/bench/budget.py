@@ -330,7 +330,8 @@ def _segmenter_network() -> Figure:
     timings = segmenter_timings()
     return Figure(
         "segmenter_network_ms",
-        f"the learned segmenter's network at {timings['internal_size']} on a {timings['frame']} frame, one thread",
+        f"the learned segmenter's network at {timings['internal_size']} on a {timings['frame']} frame, one thread, "
+        f"{timings['network_precision']}",
         float(timings["network_ms"]),
         "ms",
         10.0,

@@ -1,9 +1,10 @@
 """The budget's segmenter figures: the learned segmenter beside the classical one, in the same run.
 
 In this process, on 640x360 simulator frames with their depth: the network alone at its internal size (inputs
-resized to it, no depth, so no road-plane fit), and each segmenter's whole ``segment`` (masks at the frame's size).
-Over HTTP: /riskmap p50 of a service with each segmenter, both started side by side and timed in alternating
-blocks, so that load from elsewhere on the machine falls on both alike.
+resized to it, no depth, so no road-plane fit), at the served precision and in float32, and each segmenter's
+whole ``segment`` (masks at the frame's size). Over HTTP: /riskmap p50 of a service with each segmenter, both
+started side by side and timed in alternating blocks, so that load from elsewhere on the machine falls on both
+alike.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ def segmenter_timings(repeats: int = 50) -> dict[str, float | str]:
     try:
         frames = _frames(4)
         learned, classical = LearnedSegmenter(), ClassicalSegmenter()
+        reference = LearnedSegmenter(precision="float32")  # what auto precision is measured against
 
         def whole(segmenter: Segmenter) -> Callable[[int], object]:
             # A new MetricDepth per call: its road plane is fitted once per request, as on the service.
@@ -68,6 +70,10 @@ def segmenter_timings(repeats: int = 50) -> dict[str, float | str]:
         with torch.inference_mode():
             return {
                 "network_ms": _median_ms(lambda i: learned.probabilities([(frames[i][0], None)]), repeats, len(frames)),
+                "network_precision": str(learned.dtype).removeprefix("torch."),
+                "network_float32_ms": _median_ms(
+                    lambda i: reference.probabilities([(frames[i][0], None)]), repeats, len(frames)
+                ),
                 "learned_segment_ms": _median_ms(whole(learned), repeats, len(frames)),
                 "classical_segment_ms": _median_ms(whole(classical), repeats, len(frames)),
                 "frame": f"{frames[0][0].shape[1]}x{frames[0][0].shape[0]}",

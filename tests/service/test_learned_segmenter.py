@@ -18,7 +18,15 @@ from clients.train.command import REGRESSION
 from clients.train.heldout import _found, held_out_iou
 from service.app import create_app
 from service.backends.base import MetricDepth, SegmentRequest
-from service.backends.learned import DEFAULT_WEIGHTS, LearnedSegmenter, Views, _regions, claim_classes, label_classes
+from service.backends.learned import (
+    DEFAULT_WEIGHTS,
+    LearnedSegmenter,
+    Views,
+    _regions,
+    claim_classes,
+    inference_dtype,
+    label_classes,
+)
 from service.backends.local_models import ModelLoadError
 from service.backends.segnet import CLASSES, SegNet, far_box, fused_for_inference, load_weights, save_weights
 from service.core.fusion import FusionWeights
@@ -97,6 +105,7 @@ def test_a_worker_maps_a_batch_of_frames_as_each_one_alone():
 
 
 def test_the_shipped_weights_keep_their_cards_iou_on_a_small_held_out_set(segmenter: LearnedSegmenter):
+    # The card is scored in float32; where the CPU computes bfloat16 natively, this holds that precision to it.
     measured, recorded = held_out_iou(segmenter, **REGRESSION), segmenter.card["regression"]
     for sensor in REGRESSION["sensors"]:
         for label, row in recorded[sensor]["labels"].items():
@@ -133,6 +142,29 @@ def test_the_far_window_finds_surface_hazards_twenty_metres_ahead_that_the_input
                 scored = _found(truth, label, segmenter.segment(frame.image, LABELS))
                 found[name] += scored is not None and scored[1]
     assert found["far"] > found["input window only"], found
+
+
+def test_bfloat16_gives_float32s_labels_on_simulated_frames():
+    frames = [(frame.image, None) for frame in _frames(3)]
+    full, half = LearnedSegmenter(precision="float32"), LearnedSegmenter(precision="bfloat16")
+    assert (full.dtype, half.dtype) == (torch.float32, torch.bfloat16)
+    for exact, rounded in zip(full.probabilities(frames), half.probabilities(frames)):
+        for reference, served in ((exact.window, rounded.window), (exact.far[0], rounded.far[0])):
+            assert served.dtype == np.float32 and served.shape == reference.shape
+            assert (served.argmax(0) == reference.argmax(0)).mean() > 0.99
+            assert np.abs(served - reference).max() < 0.1
+
+
+def test_auto_precision_is_bfloat16_only_on_a_cpu_that_computes_it_natively(monkeypatch: pytest.MonkeyPatch):
+    cpu, gpu = torch.device("cpu"), torch.device("cuda", 0)
+    for native in (True, False):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda native=native: native)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+        assert inference_dtype(cpu, "auto") == (torch.bfloat16 if native else torch.float32)
+        assert inference_dtype(gpu, "auto") == torch.float32
+    assert inference_dtype(cpu, "bfloat16") == torch.bfloat16 and inference_dtype(gpu, "float32") == torch.float32
+    with pytest.raises(ValueError, match="segmenter_precision"):
+        Settings(segmenter_precision="float16")
 
 
 def test_batch_norms_folded_into_the_convs_give_the_same_logits():
