@@ -14,7 +14,7 @@ from clients.sim.sensors import DEPTH_MODELS, sensed_depth
 from clients.sim.world import Hazard, truth_label
 from service.backends.base import MetricDepth
 from service.backends.learned import height_above_plane
-from service.backends.segnet import CLASSES, FAR_WINDOW, INPUT_SIZE, far_box, far_inputs, model_inputs, model_labels
+from service.backends.segnet import CLASSES, FAR_WINDOW, INPUT_SIZE, INPUT_TOP, far_box, model_labels, window_inputs
 from service.core.camera import CameraMount, Intrinsics
 
 RENDER_SCALE = 3
@@ -26,7 +26,7 @@ would cost several times more per frame) and area-downsampled like the service's
 @dataclass(frozen=True)
 class Sample:
     inputs: np.ndarray
-    """(5, h, w) float32 (``segnet.model_inputs``)."""
+    """(5, h, w) float32 (``segnet.window_inputs``)."""
     labels: np.ndarray
     """(h, w) uint8 class indices (``segnet.CLASSES``; ``segnet.IGNORE`` = no loss)."""
 
@@ -85,7 +85,5 @@ def window_samples(
     service gives it to the network (service/backends/learned.py): its input window, and its far window
     (``FAR_WINDOW``) at the larger scale."""
     rows, cols = far_box(classes.shape[:2], FAR_WINDOW)
-    return (
-        Sample(model_inputs(image, height_m, size), model_labels(classes, size)),
-        Sample(far_inputs(image, height_m, size, FAR_WINDOW), model_labels(classes[rows, cols], size, 0.0)),
-    )
+    window, far = window_inputs(image, height_m, size, INPUT_TOP, FAR_WINDOW)
+    return Sample(window, model_labels(classes, size)), Sample(far, model_labels(classes[rows, cols], size, 0.0))

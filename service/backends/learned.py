@@ -26,11 +26,10 @@ from service.backends.relief import find_depressions
 from service.backends.segnet import (
     CLASSES,
     far_box,
-    far_inputs,
     fused_for_inference,
     input_rows,
     load_weights,
-    model_inputs,
+    window_inputs,
 )
 from service.core.masks import frame_components
 from service.settings import Precision
@@ -92,9 +91,8 @@ class LearnedSegmenter:
         inputs, boxes = [], []
         for frame, depth in frames:
             height = height_above_plane(depth)
-            inputs.append(model_inputs(frame, height, self.input_size, self.input_top))
+            inputs += window_inputs(frame, height, self.input_size, self.input_top, self.far_window)
             if self.far_window is not None:
-                inputs.append(far_inputs(frame, height, self.input_size, self.far_window))
                 boxes.append(far_box(frame.shape[:2], self.far_window))
         batch = torch.from_numpy(np.stack(inputs)).to(self.device, self.dtype, memory_format=torch.channels_last)
         probs = self.model(batch).softmax(1).cpu().numpy()  # the logits come out in float32 at any precision

@@ -116,40 +116,59 @@ def far_box(shape: tuple[int, int], window: tuple[float, float, float, float]) -
     return slice(round(top * height), round(bottom * height)), slice(round(left * width), round(right * width))
 
 
-def far_inputs(
-    frame: np.ndarray, height_m: np.ndarray | None, size: tuple[int, int], window: tuple[float, float, float, float]
-) -> np.ndarray:
-    """``model_inputs`` of a frame's far ``window`` (``FAR_WINDOW``): its box at the network's size, so at a larger
-    scale than the input window. Training and serving both make the far view here."""
-    rows, cols = far_box(frame.shape[:2], window)
-    return model_inputs(frame[rows, cols], None if height_m is None else height_m[rows, cols], size, 0.0)
-
-
 def model_labels(labels: np.ndarray, size: tuple[int, int] = INPUT_SIZE, top: float = INPUT_TOP) -> np.ndarray:
     """An (H, W) label image's input window at the network's size (nearest label, no blending of classes)."""
     return cv2.resize(labels[input_rows(labels.shape[0], top)], size, interpolation=cv2.INTER_NEAREST)
 
 
-def model_inputs(
-    frame: np.ndarray, height_m: np.ndarray | None, size: tuple[int, int] = INPUT_SIZE, top: float = INPUT_TOP
-) -> np.ndarray:
-    """(5, h, w) float32 network input of an (H, W, 3) uint8 BGR frame's input window and, where known, its (H, W)
-    height above the road plane in metres (NaN = unknown)."""
-    rows = input_rows(frame.shape[0], top)
-    frame, height_m = frame[rows], None if height_m is None else height_m[rows]
-    width, height = size
-    small = cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA)
-    out = np.zeros((IN_CHANNELS, height, width), dtype=np.float32)
-    out[:3] = small[:, :, ::-1].transpose(2, 0, 1) / np.float32(255.0) - np.float32(0.5)
-    if height_m is not None:
+def window_inputs(
+    frame: np.ndarray,
+    height_m: np.ndarray | None,
+    size: tuple[int, int] = INPUT_SIZE,
+    top: float = INPUT_TOP,
+    far_window: tuple[float, float, float, float] | None = FAR_WINDOW,
+) -> list[np.ndarray]:
+    """The (5, h, w) float32 network inputs of an (H, W, 3) uint8 BGR frame and, where known, its (H, W) height
+    above the road plane in metres (NaN = unknown): its input window below ``top``, and with a ``far_window`` that
+    window's box too (at a larger scale). Training and serving both make the inputs here."""
+    channels = _PixelChannels.of(frame, height_m)
+    views = [channels.resized((input_rows(frame.shape[0], top), slice(None)), size)]
+    if far_window is not None:
+        views.append(channels.resized(far_box(frame.shape[:2], far_window), size))
+    return views
+
+
+@dataclass(frozen=True)
+class _PixelChannels:
+    """A frame's input channels at its own size, made once for both windows; each window is area-resized from
+    them in float32 (about 0.6× the time of resizing the uint8 frame, and no rounding)."""
+
+    bgr: np.ndarray
+    """(H, W, 3) float32 in [0, 255]."""
+    height: np.ndarray | None
+    """(H, W, 2) float32: the height above the plane in ``HEIGHT_SCALE_M``, clipped to ``HEIGHT_CLIP`` and 0 where
+    unknown, and 1 where known; None without depth."""
+
+    @classmethod
+    def of(cls, frame: np.ndarray, height_m: np.ndarray | None) -> _PixelChannels:
+        if height_m is None:
+            return cls(frame.astype(np.float32), None)
         known = np.isfinite(height_m)
         scaled = np.clip(np.where(known, height_m, 0.0) / HEIGHT_SCALE_M, *HEIGHT_CLIP).astype(np.float32)
-        weight = cv2.resize(known.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
-        summed = cv2.resize(scaled * known, (width, height), interpolation=cv2.INTER_AREA)
-        # The mean height of the known pixels under each input pixel, not diluted by the unknown ones.
-        out[3] = np.where(weight > 0, summed / np.maximum(weight, 1e-6), 0.0)
-        out[4] = weight > 0.5
-    return out
+        return cls(frame.astype(np.float32), cv2.merge([scaled, known.astype(np.float32)]))
+
+    def resized(self, box: tuple[slice, slice], size: tuple[int, int]) -> np.ndarray:
+        """(5, h, w) network input of the channels' ``box`` (rows, columns) at the network's ``size``."""
+        width, height = size
+        small = cv2.resize(self.bgr[box], size, interpolation=cv2.INTER_AREA)
+        out = np.zeros((IN_CHANNELS, height, width), dtype=np.float32)
+        out[:3] = small[:, :, ::-1].transpose(2, 0, 1) / np.float32(255.0) - np.float32(0.5)
+        if self.height is not None:
+            summed, weight = cv2.split(cv2.resize(self.height[box], size, interpolation=cv2.INTER_AREA))
+            # The mean height of the known pixels under each input pixel, not diluted by the unknown ones.
+            out[3] = np.where(weight > 0, summed / np.maximum(weight, 1e-6), 0.0)
+            out[4] = weight > 0.5
+        return out
 
 
 @dataclass(frozen=True)

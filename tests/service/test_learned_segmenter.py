@@ -28,7 +28,19 @@ from service.backends.learned import (
     label_classes,
 )
 from service.backends.local_models import ModelLoadError
-from service.backends.segnet import CLASSES, SegNet, far_box, fused_for_inference, load_weights, save_weights
+from service.backends.segnet import (
+    CLASSES,
+    FAR_WINDOW,
+    HEIGHT_CLIP,
+    IN_CHANNELS,
+    INPUT_SIZE,
+    SegNet,
+    far_box,
+    fused_for_inference,
+    load_weights,
+    save_weights,
+    window_inputs,
+)
 from service.core.fusion import FusionWeights
 from service.engine import DeviceEngine, LabelledRisk, RiskmapJob, batched_kinds
 from service.imaging import encode_depth_png
@@ -142,6 +154,25 @@ def test_the_far_window_finds_surface_hazards_twenty_metres_ahead_that_the_input
                 scored = _found(truth, label, segmenter.segment(frame.image, LABELS))
                 found[name] += scored is not None and scored[1]
     assert found["far"] > found["input window only"], found
+
+
+def test_window_inputs_are_rgb_and_the_mean_known_height_of_each_window():
+    frame = np.zeros((360, 640, 3), np.uint8)
+    frame[:] = (10, 100, 200)  # BGR
+    rows, cols = far_box(frame.shape[:2], FAR_WINDOW)
+    frame[rows, cols] = (200, 100, 10)
+    height = np.full((360, 640), np.nan, np.float32)
+    height[:, :331] = 0.05  # 5 cm above the plane on the left, unknown on the right
+    height[:, :40] = 1.0  # clipped to HEIGHT_CLIP's 3 dm
+    window, far = window_inputs(frame, height)
+    assert window.shape == far.shape == (IN_CHANNELS, INPUT_SIZE[1], INPUT_SIZE[0]) and window.dtype == np.float32
+    assert window[:3, -1, -1] == pytest.approx([200 / 255 - 0.5, 100 / 255 - 0.5, 10 / 255 - 0.5], abs=1e-6)
+    assert far[:3, 64, 112] == pytest.approx([10 / 255 - 0.5, 100 / 255 - 0.5, 200 / 255 - 0.5], abs=1e-6)
+    assert window[3, :, 20:100] == pytest.approx(0.5) and window[3, :, :10] == pytest.approx(HEIGHT_CLIP[1])
+    assert window[3, :, 115] == pytest.approx(0.5)  # 85 % known: their mean, not diluted by the unknown pixels
+    assert (window[4, :, :116] == 1).all() and (window[3:, :, 116:] == 0).all()  # unknown: no height, not known
+    without = window_inputs(frame, None, far_window=None)
+    assert len(without) == 1 and (without[0][3:] == 0).all() and np.allclose(without[0][:3], window[:3], atol=1e-6)
 
 
 def test_bfloat16_gives_float32s_labels_on_simulated_frames():
