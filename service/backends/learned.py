@@ -128,7 +128,9 @@ def inference_dtype(device: torch.device, precision: Precision) -> torch.dtype:
     weights were scored in."""
     if precision != "auto":
         return getattr(torch, precision)
-    native = device.type == "cpu" and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    # torch's own CPU checks, private: a torch build without them counts as no native bfloat16.
+    checks = (getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+    native = device.type == "cpu" and any(check is not None and check() for check in checks)
     return torch.bfloat16 if native else torch.float32
 
 

@@ -194,6 +194,9 @@ def test_auto_precision_is_bfloat16_only_on_a_cpu_that_computes_it_natively(monk
         assert inference_dtype(cpu, "auto") == (torch.bfloat16 if native else torch.float32)
         assert inference_dtype(gpu, "auto") == torch.float32
     assert inference_dtype(cpu, "bfloat16") == torch.bfloat16 and inference_dtype(gpu, "float32") == torch.float32
+    for check in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):  # a torch build without them
+        monkeypatch.delattr(torch.cpu, check)
+    assert inference_dtype(cpu, "auto") == torch.float32
     with pytest.raises(ValueError, match="segmenter_precision"):
         Settings(segmenter_precision="float16")
 
