@@ -151,11 +151,12 @@ class _PixelChannels:
 
     @classmethod
     def of(cls, frame: np.ndarray, height_m: np.ndarray | None) -> _PixelChannels:
+        bgr = frame.astype(np.float32)
         if height_m is None:
-            return cls(frame.astype(np.float32), None)
+            return cls(bgr, None)
         known = np.isfinite(height_m)
         scaled = np.clip(np.where(known, height_m, 0.0) / HEIGHT_SCALE_M, *HEIGHT_CLIP).astype(np.float32)
-        return cls(frame.astype(np.float32), cv2.merge([scaled, known.astype(np.float32)]))
+        return cls(bgr, cv2.merge([scaled, known.astype(np.float32)]))
 
     def resized(self, box: tuple[slice, slice], size: tuple[int, int]) -> np.ndarray:
         """(5, h, w) network input of the channels' ``box`` (rows, columns) at the network's ``size``."""
